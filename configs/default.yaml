@@ -1,0 +1,97 @@
+# msn-backend default configuration. Every key is optional; an unknown key is an error.
+# Thresholds from the MSN-SLAM paper (section IV-A): tau_co, tau_flow, n_local, delta_dist, delta_vis.
+
+# Factor graph and iSAM2.
+graph:
+  # Incremental solver parameters.
+  isam2:
+    # iSAM2 relinearization threshold on the tangent delta (GTSAM default).
+    relinearize_threshold: 0.1
+    # Check relinearization every this many updates (GTSAM default).
+    relinearize_skip: 10
+    # Linear solver inside iSAM2: CHOLESKY or QR.
+    factorization: CHOLESKY
+    # Back-substitution stops below this change (GTSAM default).
+    wildfire_threshold: 0.001
+  # Sigma (rad) of the prior that fixes the first pose of the first robot.
+  prior_sigma_rot: 1.0e-06
+  # Sigma (m) of the prior that fixes the first pose of the first robot.
+  prior_sigma_trans: 1.0e-06
+  # Sigma of the weak prior on the first pose of every later robot (until loops join them).
+  other_robot_prior_sigma: 10.0
+  # Robust kernel on loop-closure factors.
+  loop_kernel: huber
+  # Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.
+  loop_kernel_param: 1.345
+  # Sigma of the damping prior added near a key after an indeterminant system.
+  damping_sigma: 1000.0
+  # A key counts as changed when its pose moved more than this.
+  change_tolerance: 1.0e-09
+  # Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.
+  planar_lift_sigma: 0.0001
+# Local-to-global batch refinement.
+refinement:
+  # Run batch refinement of the whole graph in a worker process.
+  enabled: true
+  # Start batch LM from the current estimate, chordal init, or the best of both.
+  initialization: odometry
+  # Levenberg-Marquardt iteration limit.
+  max_iterations: 100
+  # Levenberg-Marquardt relative error tolerance.
+  relative_error_tol: 1.0e-07
+  # At most one refinement is started per this many seconds.
+  min_interval_s: 2.0
+  # Loop closures that must arrive before another refinement is triggered.
+  min_new_loops: 1
+  # Apply a refinement only if it lowers the graph error by at least this relative amount.
+  min_improvement: 0.0001
+  # Run a final refinement when the session closes.
+  on_shutdown: true
+# Journal, snapshots and session directory.
+storage:
+  # When the journal is fsynced: always, commit or never.
+  fsync: commit
+  # Write a snapshot (records + estimate) every this many updates.
+  snapshot_every_updates: 500
+  # How many snapshots to keep in the session directory.
+  snapshots_kept: 2
+  # Inbound payloads larger than this are rejected.
+  max_message_bytes: 67108864
+# Loop-closure detection thresholds.
+loops:
+  # Cosine similarity a place-recognition candidate needs (paper: tau_co).
+  tau_co: 0.75
+  # Candidates taken from the descriptor index per keyframe.
+  top_k: 5
+  # Most recent own keyframes excluded from place recognition.
+  temporal_gap: 30
+# Front-end tracking thresholds.
+tracking:
+  # Mean optical flow (px) that makes a new keyframe (paper: tau_flow).
+  tau_flow: 2.5
+  # Keyframes in the tracker's local window (paper: N_local).
+  n_local: 15
+# Neural submap allocation and distillation.
+submaps:
+  # Camera distance (m) from the active submap centre that opens a new submap.
+  delta_dist: 2.0
+  # Visible share of the active submap's keyframes below which a new one opens.
+  delta_vis: 0.6
+  # Distillation weight on occupancy agreement (paper: omega_g).
+  w_g: 1.0
+  # Distillation weight on colour agreement (paper: omega_c).
+  w_c: 1.0
+# Zenoh transport (loopback only by default).
+zenoh:
+  # First segment of every key expression.
+  prefix: msn
+  # Session mode of the backend: router (embedded) or client (existing routers).
+  mode: router
+  # Endpoints the backend listens on (loopback by default).
+  listen: ['tcp/127.0.0.1:7447']
+  # Routers to connect to instead of (or besides) listening.
+  connect: []
+  # Zenoh multicast scouting; must stay off on shared machines.
+  multicast_scouting: false
+  # Zenoh gossip scouting; must stay off on shared machines.
+  gossip_scouting: false

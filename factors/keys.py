@@ -1,0 +1,74 @@
+"""Multi-robot key scheme.
+
+Keyframe poses are ``gtsam.LabeledSymbol('x', label, id)`` and submap anchors
+``gtsam.LabeledSymbol('s', label, id)``, where ``label`` is one character per robot. Robots get labels in
+the order they first appear (a-z, A-Z, 0-9: 62 robots). The order is part of the journal, so replaying a
+session assigns the same labels.
+"""
+
+from __future__ import annotations
+
+import string
+
+import gtsam
+
+POSE_CHR = "x"
+SUBMAP_CHR = "s"
+ROBOT_LABELS = string.ascii_lowercase + string.ascii_uppercase + string.digits
+MAX_INDEX = (1 << 48) - 1
+
+
+class KeySchemeError(ValueError):
+    pass
+
+
+class KeyScheme:
+    """Robot name <-> label character, and keys for poses and submaps."""
+
+    def __init__(self, robots: list[str] | None = None):
+        self._label_of: dict[str, str] = {}
+        self._robot_of: dict[str, str] = {}
+        for r in robots or []:
+            self.label(r)
+
+    @property
+    def robots(self) -> list[str]:
+        return list(self._label_of)
+
+    def label(self, robot: str) -> str:
+        label = self._label_of.get(robot)
+        if label is None:
+            if len(self._label_of) >= len(ROBOT_LABELS):
+                raise KeySchemeError(f"more than {len(ROBOT_LABELS)} robots in one graph")
+            label = ROBOT_LABELS[len(self._label_of)]
+            self._label_of[robot] = label
+            self._robot_of[label] = robot
+        return label
+
+    def pose(self, robot: str, kf_id: int) -> int:
+        return self._key(POSE_CHR, robot, kf_id)
+
+    def submap(self, robot: str, submap_id: int) -> int:
+        return self._key(SUBMAP_CHR, robot, submap_id)
+
+    def _key(self, chr_: str, robot: str, index: int) -> int:
+        if not 0 <= index <= MAX_INDEX:
+            raise KeySchemeError(f"index {index} outside [0, 2^48)")
+        return gtsam.LabeledSymbol(ord(chr_), ord(self.label(robot)), index).key()
+
+    def decode(self, key: int) -> tuple[str, str, int]:
+        """key -> (kind character, robot name, index)."""
+        sym = gtsam.LabeledSymbol(key)
+        label = chr(sym.label())
+        robot = self._robot_of.get(label)
+        if robot is None:
+            raise KeySchemeError(f"key {key} has unknown robot label {label!r}")
+        return chr(sym.chr()), robot, sym.index()
+
+    def describe(self, key: int) -> str:
+        """Human-readable key, e.g. ``x:robot1:42``."""
+        try:
+            kind, robot, index = self.decode(key)
+        except KeySchemeError:
+            return str(key)
+        return f"{kind}:{robot}:{index}"

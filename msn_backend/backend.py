@@ -1,0 +1,555 @@
+"""The graph node's logic without transport: validate -> journal -> records -> iSAM2 -> refinement.
+
+The Zenoh service (``msn-backend serve``) and the in-process benchmark drive the same :class:`Backend`:
+``submit`` each message, ``commit`` once per batch. Everything that changes the graph is journaled in the
+order it happened (messages, commit points, applied refinements), so replaying a journal rebuilds the same
+graph, bit for bit.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from factors.builders import (
+    array_from_pose3,
+    pose3_from_msg,
+    prior_record,
+    record_from_prior,
+    record_from_relative,
+)
+from factors.covariance import isotropic
+from factors.keys import KeyScheme
+from factors.records import FactorKind, FactorRecord, Origin
+from msn_backend import schema
+from msn_backend.config import Config
+from msn_backend.graph.core import GraphCore, UpdateResult
+from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine, reply_from_outcome
+from msn_backend.schema import Event, EventKind, Keyframe, LoopCandidate, PosePrior, RelativePose, SchemaError
+from msn_backend.storage.journal import (
+    CommitEntry,
+    Journal,
+    JournalContents,
+    MessageEntry,
+    RefinementEntry,
+)
+from msn_backend.storage.session import KeyframeInfo, SessionDir, Snapshot
+
+log = logging.getLogger(__name__)
+
+
+class InputRejected(ValueError):
+    """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...)."""
+
+    def __init__(self, msg: object, field: str, reason: str):
+        self.field = field
+        self.reason = reason
+        name = type(msg).__name__
+        where = f"{getattr(msg, 'source', '?')}#{getattr(msg, 'seq', '?')}"
+        super().__init__(f"{name} {where}: {field}: {reason}")
+
+
+class SubmitStatus(enum.Enum):
+    ACCEPTED = "accepted"
+    DUPLICATE = "duplicate"
+
+
+@dataclass
+class KeyframeState:
+    robot: str
+    id: int
+    key: int
+    stamp_ns: int
+    T_world_cam: schema.Pose
+
+
+class SeqTracker:
+    """Per-source de-duplication and the highest contiguous sequence number (what an ack covers)."""
+
+    def __init__(self) -> None:
+        self.contiguous: dict[str, int] = {}
+        self._above: dict[str, set[int]] = {}
+
+    def seen(self, source: str, seq: int) -> bool:
+        return seq <= self.contiguous.get(source, -1) or seq in self._above.get(source, ())
+
+    def add(self, source: str, seq: int) -> None:
+        above = self._above.setdefault(source, set())
+        above.add(seq)
+        c = self.contiguous.get(source, -1)
+        while c + 1 in above:
+            c += 1
+            above.discard(c)
+        self.contiguous[source] = c
+
+
+@dataclass
+class Stats:
+    updates: int = 0
+    messages: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    refinements_started: int = 0
+    refinements_applied: int = 0
+    loops_since_refinement: int = 0
+
+
+class Backend:
+    """One session of the graph node. Use :meth:`create` or :meth:`resume`; call :meth:`close` at the end."""
+
+    def __init__(self, cfg: Config, session: SessionDir | None, journal: Journal | None, *, workers: bool = True):
+        self.cfg = cfg
+        self.session = session
+        self.journal = journal
+        self.core = GraphCore(cfg.graph)
+        self.keys = KeyScheme()
+        self.keyframes: dict[tuple[str, int], KeyframeState] = {}
+        self.seqs = SeqTracker()
+        self.stats = Stats()
+        self.events: deque[Event] = deque(maxlen=10_000)
+        self.on_event: Callable[[Event], None] | None = None
+        self.update_latencies_s: list[float] = []
+        self.refinement_history: list[dict] = []
+        self._next_record_id = 0
+        self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
+        self._robots_with_prior: set[str] = set()
+        self._replaying = False
+        self._last_refine_start = -np.inf
+        self._worker: RefinementWorker | None = None
+        if workers and cfg.refinement.enabled:
+            self._worker = RefinementWorker(cfg.refinement)
+        self._journal_entries = 0
+        self._ack_points: deque[tuple[int, dict[str, int]]] = deque()  # (journal entries, contiguous seqs)
+        self._acked: dict[str, int] = {}
+        self._closed = False
+
+    # -- lifecycle ----------------------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, cfg: Config, run_dir: str | Path | None, *, overwrite: bool = False, workers: bool = True):
+        """A new session; ``run_dir=None`` keeps nothing on disk (tests, throw-away benchmarks)."""
+        if run_dir is None:
+            return cls(cfg, None, None, workers=workers)
+        session = SessionDir.create(run_dir, cfg, overwrite=overwrite)
+        return cls(cfg, session, Journal(session.journal_path, cfg.storage.fsync), workers=workers)
+
+    @classmethod
+    def resume(cls, cfg: Config, run_dir: str | Path, *, workers: bool = True) -> Backend:
+        """Rebuild the graph from the journal of ``run_dir`` and carry on appending to it."""
+        session = SessionDir.open(run_dir)
+        journal, contents = Journal.open_existing(session.journal_path, cfg.storage.fsync)
+        backend = cls(cfg, session, journal, workers=workers)
+        backend.replay(contents)
+        return backend
+
+    def replay(self, contents: JournalContents) -> None:
+        """Apply journaled entries in order, without journaling them again."""
+        if contents.torn is not None:
+            t = contents.torn
+            self._emit(
+                EventKind.RECOVERY,
+                f"journal torn at byte {t.offset} ({t.reason}); {t.trailing_bytes} bytes skipped",
+                offset=t.offset,
+                trailing_bytes=t.trailing_bytes,
+            )
+        self._replaying = True
+        try:
+            for entry in contents.entries:
+                if isinstance(entry, MessageEntry):
+                    self.submit(schema.decode(entry.data, entry.message_type), raw=entry.data)
+                elif isinstance(entry, CommitEntry):
+                    self.commit()
+                elif isinstance(entry, RefinementEntry):
+                    self._apply_refinement(entry)
+            self.commit()
+        finally:
+            self._replaying = False
+        self._journal_entries = len(contents.entries)
+        self._emit(
+            EventKind.RECOVERY, f"replayed {len(contents.entries)} journal entries", entries=len(contents.entries)
+        )
+
+    def close(self) -> dict:
+        """Finish: final refinement, snapshot, trajectories, summary. Returns the summary."""
+        if self._closed:
+            return {}
+        self._closed = True
+        self.commit()
+        rc = self.cfg.refinement
+        if self._worker is not None:
+            try:
+                if self._worker.busy:
+                    self._handle_reply(self._worker.poll(timeout=None))
+                if rc.on_shutdown and self.core.records:
+                    self._start_refinement()
+                    self._handle_reply(self._worker.poll(timeout=None))
+            except RuntimeError as exc:
+                self._worker_failed(exc)
+            else:
+                self._worker.close()
+                self._worker = None
+        elif rc.enabled and rc.on_shutdown and self.core.records:
+            # No worker process (disabled or dead): the session is ending, so solve in-process.
+            out = refine(
+                self.core.records, self.core.estimate(), rc.initialization, rc.max_iterations, rc.relative_error_tol
+            )
+            self._handle_reply(reply_from_outcome(out))
+        summary = self.summary()
+        if self.session is not None:
+            self.write_snapshot()
+            self.write_trajectories()
+            self.session.write_summary(summary)
+        if self.journal is not None:
+            self.journal.close()
+        return summary
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- intake -------------------------------------------------------------------------------------------
+
+    def submit(self, msg: schema.InboundMessage, raw: bytes | None = None) -> SubmitStatus:
+        """Accept one validated message: de-duplicate, check against the graph, journal, turn into records.
+
+        Raises :class:`InputRejected` (nothing is journaled or changed) when the message cannot be used.
+        """
+        if self.seqs.seen(msg.source, msg.seq):
+            self.stats.duplicates += 1
+            return SubmitStatus.DUPLICATE
+        try:
+            records, keyframe = self._records_for(msg)
+        except (InputRejected, SchemaError) as exc:
+            self.stats.rejected += 1
+            self._emit(
+                EventKind.INPUT_REJECTED,
+                str(exc),
+                robot=msg.robot,
+                source=msg.source,
+                seq=msg.seq,
+                field=getattr(exc, "field", ""),
+            )
+            raise
+        if self.journal is not None and not self._replaying:
+            self.journal.append(MessageEntry(type(msg).__name__, raw if raw is not None else schema.encode(msg)))
+            self._journal_entries += 1
+        self.seqs.add(msg.source, msg.seq)
+        if keyframe is not None:
+            self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
+        for r in records:
+            self._waiting.append(r)
+            if r.kind is FactorKind.LOOP:
+                self.stats.loops_since_refinement += 1
+        self._next_record_id += len(records)
+        self.stats.messages += 1
+        return SubmitStatus.ACCEPTED
+
+    def _rid(self, offset: int = 0) -> int:
+        return self._next_record_id + offset
+
+    def _kf(self, msg: object, robot: str, kf_id: int, field: str) -> KeyframeState:
+        kf = self.keyframes.get((robot, kf_id))
+        if kf is None:
+            raise InputRejected(msg, field, f"unknown keyframe {robot}/{kf_id} (send its Keyframe first)")
+        return kf
+
+    def _records_for(self, msg: schema.InboundMessage) -> tuple[list[FactorRecord], KeyframeState | None]:
+        """Records a message adds; raises InputRejected without touching any state."""
+        g = self.cfg.graph
+        if isinstance(msg, Keyframe):
+            existing = self.keyframes.get((msg.robot, msg.id))
+            if existing is not None:
+                if existing.stamp_ns == msg.stamp_ns and existing.T_world_cam == msg.T_world_cam:
+                    return [], None
+                raise InputRejected(msg, "id", f"keyframe {msg.robot}/{msg.id} already exists with different content")
+            key = self.keys.pose(msg.robot, msg.id)
+            kf = KeyframeState(msg.robot, msg.id, key, msg.stamp_ns, msg.T_world_cam)
+            records = []
+            if msg.robot not in self._robots_with_prior:
+                # The first keyframe of each robot fixes its gauge: tightly for the first robot, weakly for
+                # later ones so that inter-robot loop closures can still move them.
+                first = not self._robots_with_prior
+                cov = (
+                    isotropic(g.prior_sigma_rot, g.prior_sigma_trans)
+                    if first
+                    else isotropic(g.other_robot_prior_sigma, g.other_robot_prior_sigma)
+                )
+                origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
+                records.append(prior_record(self._rid(), key, msg.T_world_cam, cov, origin=origin))
+                self._robots_with_prior.add(msg.robot)
+            return records, kf
+        if isinstance(msg, RelativePose):
+            (ra, ia), (rb, ib) = schema.endpoints(msg)
+            a = self._kf(msg, ra, ia, "from_id")
+            b = self._kf(msg, rb, ib, "to_id")
+            rec = record_from_relative(self._rid(), msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
+            return [rec], None
+        if isinstance(msg, PosePrior):
+            kf = self._kf(msg, msg.robot, msg.id, "id")
+            return [record_from_prior(self._rid(), msg, kf.key)], None
+        if isinstance(msg, LoopCandidate):
+            raise InputRejected(msg, "type", "this backend does not verify raw LoopCandidates yet; send RelativePose")
+        raise InputRejected(msg, "type", f"unsupported message type {type(msg).__name__}")
+
+    # -- graph updates ------------------------------------------------------------------------------------
+
+    def _initial_values(self) -> tuple[list[FactorRecord], dict[int, gtsam.Pose3]]:
+        """Records that can enter the graph now, and initial values for their new keys.
+
+        A new key is initialized by composing a between-factor measurement with an endpoint that already has
+        a value (the current estimate, or a value made earlier in this batch), so odometry chains and records
+        that arrived out of order all resolve.
+        """
+        values: dict[int, gtsam.Pose3] = {}
+        core = self.core
+
+        def value(k: int) -> gtsam.Pose3 | None:
+            if k in values:
+                return values[k]
+            return core.pose(k) if core.has_key(k) else None
+
+        ready: list[FactorRecord] = []
+        waiting = self._waiting
+        progress = True
+        while waiting and progress:
+            progress = False
+            still: list[FactorRecord] = []
+            for r in waiting:
+                if not r.is_between:
+                    if value(r.keys[0]) is None:
+                        values[r.keys[0]] = pose3_from_msg(r.measurement)
+                    ready.append(r)
+                    progress = True
+                    continue
+                va, vb = value(r.keys[0]), value(r.keys[1])
+                if va is None and vb is None:
+                    still.append(r)
+                    continue
+                T = pose3_from_msg(r.measurement)
+                if vb is None:
+                    values[r.keys[1]] = va.compose(T)
+                elif va is None:
+                    values[r.keys[0]] = vb.compose(T.inverse())
+                ready.append(r)
+                progress = True
+            waiting = still
+        self._waiting = waiting
+        ready.sort(key=lambda r: r.id)
+        return ready, values
+
+    def commit(self) -> UpdateResult | None:
+        """One iSAM2 update with everything submitted since the last commit; journal durable before return."""
+        t0 = time.perf_counter()
+        journaling = self.journal is not None and not self._replaying
+        if journaling:  # group commit: the disk works while iSAM2 does
+            self.journal.sync_async()
+            self._ack_points.append((self.journal.appended, dict(self.seqs.contiguous)))
+        ready, values = self._initial_values()
+        result = None
+        if ready:
+            result = self.core.update(ready, values)
+            for key in result.recoveries:
+                self._emit(
+                    EventKind.RECOVERY,
+                    f"indeterminant linear system near {self.keys.describe(key)}: damped and rebuilt",
+                    key=key,
+                )
+            self.stats.updates += 1
+            if journaling:
+                self.journal.append(CommitEntry(result.version))
+                self._journal_entries += 1
+        if result is not None and not self._replaying:
+            self.update_latencies_s.append(time.perf_counter() - t0)
+            self._after_update()
+        return result
+
+    def _after_update(self) -> None:
+        every = self.cfg.storage.snapshot_every_updates
+        if self.session is not None and every > 0 and self.stats.updates % every == 0:
+            self.write_snapshot()
+        if self._worker is None:
+            return
+        try:
+            if self._worker.busy:
+                self._handle_reply(self._worker.poll())
+            rc = self.cfg.refinement
+            if (
+                not self._worker.busy
+                and self.stats.loops_since_refinement >= rc.min_new_loops
+                and time.perf_counter() - self._last_refine_start >= rc.min_interval_s
+            ):
+                self._start_refinement()
+        except RuntimeError as exc:
+            self._worker_failed(exc)
+
+    def _worker_failed(self, exc: Exception) -> None:
+        log.error("refinement worker failed: %s; continuing without background refinement", exc)
+        self._emit(EventKind.REFINEMENT, f"refinement worker failed: {exc}; continuing incrementally only")
+        self._worker.close()
+        self._worker = None
+
+    # -- refinement ---------------------------------------------------------------------------------------
+
+    def _start_refinement(self) -> None:
+        self._worker.submit(self.core.records, self.core.estimate(), self.cfg.refinement.initialization)
+        self._last_refine_start = time.perf_counter()
+        self.stats.loops_since_refinement = 0
+        self.stats.refinements_started += 1
+
+    def _handle_reply(self, reply) -> None:
+        if reply is None:
+            return
+        entry = {
+            "graph_version": self.core.version,
+            "initial_error": reply.initial_error,
+            "final_error": reply.final_error,
+            "initialization": reply.initialization,
+            "attempts": dict(reply.attempts),
+            "iterations": reply.iterations,
+            "duration_s": reply.duration_s,
+            "applied": False,
+        }
+        if reply.error:
+            entry["reason"] = reply.error
+            self.refinement_history.append(entry)
+            self._emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **_flat(reply.attempts))
+            return
+        poses = np.frombuffer(reply.poses).reshape(-1, 7)
+        candidate = self._merged(arrays_to_values(reply.keys, poses))
+        current = self.core.error()
+        proposed = self.core.error(candidate)
+        entry["error_before_apply"] = current
+        entry["error_after_apply"] = proposed
+        if proposed < current * (1.0 - self.cfg.refinement.min_improvement):
+            rec = RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization)
+            if self.journal is not None:
+                self.journal.append(rec)
+                self._journal_entries += 1
+            self._apply_refinement(rec)
+            entry["applied"] = True
+            self.stats.refinements_applied += 1
+        else:
+            entry["reason"] = "no significant improvement over the incremental estimate"
+        self.refinement_history.append(entry)
+        self._emit(
+            EventKind.REFINEMENT,
+            f"refinement {'applied' if entry['applied'] else 'not applied'}: error {current:.6g} -> {proposed:.6g}",
+            error_before=current,
+            error_after=proposed,
+            applied=int(entry["applied"]),
+        )
+
+    def _merged(self, refined: gtsam.Values) -> gtsam.Values:
+        """Refined poses, plus the current estimate for keys that entered the graph while it ran."""
+        merged = gtsam.Values(refined)
+        current = self.core.estimate()
+        for k in current.keys():  # noqa: SIM118 (gtsam.Values)
+            if not merged.exists(k):
+                merged.insert(k, current.atPose3(k))
+        return merged
+
+    def _apply_refinement(self, entry: RefinementEntry) -> None:
+        values = self._merged(arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7)))
+        self.core.reseed(values)
+
+    # -- outputs ------------------------------------------------------------------------------------------
+
+    def _emit(self, kind: EventKind, message: str, *, robot: str = "", source: str = "", seq: int = -1, **details):
+        ev = Event(
+            stamp_ns=time.time_ns(),
+            kind=kind,
+            message=message,
+            robot=robot,
+            source=source,
+            seq=seq,
+            details={k: v for k, v in details.items() if isinstance(v, int | float | str)},
+        )
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def snapshot(self) -> Snapshot:
+        est = self.core.estimate()
+        keys = list(est.keys())
+        poses = np.array([array_from_pose3(est.atPose3(k)) for k in keys]).reshape(-1, 7)
+        return Snapshot(
+            graph_version=self.core.version,
+            journal_entries=self._journal_entries,
+            robots=self.keys.robots,
+            keyframes=[KeyframeInfo(k.robot, k.id, k.key, k.stamp_ns) for k in self.keyframes.values()],
+            records=self.core.records,
+            removed=list(self.core.removed),
+            keys=keys,
+            poses=poses.tobytes(),
+        )
+
+    def write_snapshot(self) -> None:
+        self.session.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
+
+    def trajectories(self) -> dict[str, tuple[list[int], np.ndarray]]:
+        """Per robot, keyframe stamps and [x y z qx qy qz qw] rows, ordered by stamp."""
+        out: dict[str, tuple[list[int], list[np.ndarray]]] = {}
+        for kf in sorted(self.keyframes.values(), key=lambda k: (k.robot, k.stamp_ns, k.id)):
+            if self.core.has_key(kf.key):
+                stamps, rows = out.setdefault(kf.robot, ([], []))
+                stamps.append(kf.stamp_ns)
+                rows.append(array_from_pose3(self.core.pose(kf.key)))
+        return {r: (s, np.array(rows).reshape(-1, 7)) for r, (s, rows) in out.items()}
+
+    def write_trajectories(self) -> None:
+        for robot, (stamps, rows) in self.trajectories().items():
+            self.session.write_tum(robot, stamps, rows)
+
+    def acked(self, source: str) -> int:
+        """Highest contiguous seq of ``source`` that is durable in the journal: what an Ack may cover."""
+        if self.journal is None:
+            return self.seqs.contiguous.get(source, -1)
+        durable = self.journal.durable
+        while self._ack_points and self._ack_points[0][0] <= durable:
+            self._acked = self._ack_points.popleft()[1]
+        return self._acked.get(source, -1)
+
+    def flush(self) -> None:
+        """Make everything journaled so far durable (and acknowledgeable) now."""
+        if self.journal is not None:
+            self.journal.sync()
+
+    def summary(self) -> dict:
+        lat = np.array(self.update_latencies_s) * 1e3
+        pct = (lambda q: float(np.percentile(lat, q))) if lat.size else (lambda q: 0.0)
+        kinds: dict[str, int] = {}
+        for r in self.core.records:
+            kinds[r.kind.value] = kinds.get(r.kind.value, 0) + 1
+        return {
+            "poses": len(self.core.keys()),
+            "factors": len(self.core.records),
+            "factors_by_kind": kinds,
+            "error": self.core.error() if self.core.records else 0.0,
+            "graph_version": self.core.version,
+            "updates": self.stats.updates,
+            "messages": self.stats.messages,
+            "duplicates": self.stats.duplicates,
+            "rejected": self.stats.rejected,
+            "waiting_records": len(self._waiting),
+            "recoveries": self.core.recoveries,
+            "refinements_started": self.stats.refinements_started,
+            "refinements_applied": self.stats.refinements_applied,
+            "p50_update_ms": pct(50),
+            "p90_update_ms": pct(90),
+            "p99_update_ms": pct(99),
+            "max_update_ms": float(lat.max()) if lat.size else 0.0,
+        }
+
+
+def _flat(d: dict[str, str]) -> dict[str, str]:
+    return {str(k): str(v) for k, v in d.items()}

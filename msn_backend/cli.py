@@ -1,0 +1,144 @@
+"""``msn-backend``: a thin command line over library functions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from msn_backend.config import ConfigError, load_config
+
+log = logging.getLogger("msn_backend")
+
+
+def _progress(label: str):
+    """A rich progress bar on stderr; returns (callback, context manager)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    task = bar.add_task(label, total=None)
+
+    def update(done: int, total: int) -> None:
+        if done % 25 == 0 or done == total:
+            bar.update(task, completed=done, total=total)
+
+    return update, bar
+
+
+def demo_dataset(data_dir: Path) -> Path:
+    """sphere2500 from ../shared/data when present, else the copy GTSAM's Python package ships."""
+    local = data_dir / "posegraphs" / "sphere2500" / "sphere2500.g2o"
+    if local.is_file():
+        return local
+    import gtsam
+
+    return Path(gtsam.findExampleDataFile("sphere2500.txt"))
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from msn_backend.bench import pgo
+
+    cfg = load_config(args.config)
+    path = Path(args.dataset) if args.dataset else demo_dataset(Path(args.data))
+    print(f"streaming {path} through the graph core (one iSAM2 update per new pose) ...", file=sys.stderr)
+    update, bar = _progress("poses")
+    with bar:
+        result = pgo.run(path, cfg, run_dir=args.run_dir, progress=update, baseline=False)
+    print(
+        f"\n{result['dataset']}: {result['poses']} poses, {result['factors']} factors\n"
+        f"  final error        {result['final_error']:.6g}   (after the final batch refinement)\n"
+        f"  batch optimum      {result['batch_error']:.6g}   (best of LM from odometry / chordal init: "
+        f"{result['batch_init']})\n"
+        f"  error ratio        {result['error_ratio']:.6f}\n"
+        f"  update latency     p50 {result['p50_update_ms']:.2f} ms, p99 {result['p99_update_ms']:.2f} ms, "
+        f"max {result['max_update_ms']:.2f} ms\n"
+        f"  refinements        {result['refinements']} applied of {result['refinements_started']} run\n"
+        f"  total              {result['total_s']:.2f} s\n"
+        f"  session directory  {args.run_dir}"
+    )
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    if args.what == "pgo":
+        from msn_backend.bench import pgo
+
+        update, bar = _progress(Path(args.path).name)
+        with bar:
+            result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update)
+    else:  # argparse restricts choices
+        raise AssertionError(args.what)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:24s} {v}")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from msn_backend.config import dump_config, iter_field_docs
+
+    cfg = load_config(args.config)
+    if args.docs:
+        for key, text in iter_field_docs():
+            print(f"{key:40s} {text}")
+    else:
+        print(dump_config(cfg), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="msn-backend", description="SLAM backend: one iSAM2 graph fed over Zenoh.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="stream sphere2500 through the graph core and summarize")
+    d.add_argument("--data", default="../shared/data", help="shared data folder (default ../shared/data)")
+    d.add_argument("--dataset", help="pose-graph file to use instead of sphere2500")
+    d.add_argument("--config", help="config preset (default configs/default.yaml)")
+    d.add_argument("--run-dir", default="runs/demo", help="session directory to write")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    d.set_defaults(func=cmd_demo)
+
+    b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
+    b.add_argument("what", choices=["pgo"], help="pgo: pose-graph streaming vs bare iSAM2 and batch LM")
+    b.add_argument("path", help="pose-graph file (g2o or TORO)")
+    b.add_argument("--config", help="config preset (default configs/default.yaml)")
+    b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=cmd_bench)
+
+    c = sub.add_parser("config", help="print the effective configuration")
+    c.add_argument("--config", help="config preset (default configs/default.yaml)")
+    c.add_argument("--docs", action="store_true", help="print every key with its docstring")
+    c.set_defaults(func=cmd_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

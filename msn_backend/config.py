@@ -1,0 +1,250 @@
+"""Typed configuration loaded from YAML presets.
+
+Every field carries a one-line ``doc`` in its metadata so that ``msn-backend config`` and the tests can
+check that nothing is undocumented. Unknown or mistyped keys are errors that name the key and the file:
+a silently ignored typo in a robustness threshold is how SLAM systems break in the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import enum
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from factors.records import RobustKernelKind
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
+
+
+def doc(default: Any, text: str) -> Any:
+    """A dataclass field with a default and a one-line docstring."""
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda d=default: type(d)(d), metadata={"doc": text})
+    return field(default=default, metadata={"doc": text})
+
+
+def section(cls: type, text: str) -> Any:
+    return field(default_factory=cls, metadata={"doc": text})
+
+
+class FsyncPolicy(enum.StrEnum):
+    ALWAYS = "always"
+    """fsync after every journal append."""
+    COMMIT = "commit"
+    """fsync once per graph update, before anything of that batch is acknowledged."""
+    NEVER = "never"
+    """Leave flushing to the OS (tests and throw-away runs only)."""
+
+
+class Initialization(enum.StrEnum):
+    ODOMETRY = "odometry"
+    CHORDAL = "chordal"
+    BEST = "best"
+
+
+class Factorization(enum.StrEnum):
+    CHOLESKY = "CHOLESKY"
+    QR = "QR"
+
+
+@dataclass
+class ISAM2Config:
+    relinearize_threshold: float = doc(0.1, "iSAM2 relinearization threshold on the tangent delta (GTSAM default).")
+    relinearize_skip: int = doc(10, "Check relinearization every this many updates (GTSAM default).")
+    factorization: Factorization = doc(Factorization.CHOLESKY, "Linear solver inside iSAM2: CHOLESKY or QR.")
+    wildfire_threshold: float = doc(0.001, "Back-substitution stops below this change (GTSAM default).")
+
+
+@dataclass
+class GraphConfig:
+    isam2: ISAM2Config = section(ISAM2Config, "Incremental solver parameters.")
+    prior_sigma_rot: float = doc(1e-6, "Sigma (rad) of the prior that fixes the first pose of the first robot.")
+    prior_sigma_trans: float = doc(1e-6, "Sigma (m) of the prior that fixes the first pose of the first robot.")
+    other_robot_prior_sigma: float = doc(
+        10.0, "Sigma of the weak prior on the first pose of every later robot (until loops join them)."
+    )
+    loop_kernel: RobustKernelKind = doc(RobustKernelKind.HUBER, "Robust kernel on loop-closure factors.")
+    loop_kernel_param: float = doc(1.345, "Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.")
+    damping_sigma: float = doc(1e3, "Sigma of the damping prior added near a key after an indeterminant system.")
+    change_tolerance: float = doc(1e-9, "A key counts as changed when its pose moved more than this.")
+    planar_lift_sigma: float = doc(1e-4, "Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.")
+
+
+@dataclass
+class RefinementConfig:
+    enabled: bool = doc(True, "Run batch refinement of the whole graph in a worker process.")
+    initialization: Initialization = doc(
+        Initialization.ODOMETRY, "Start batch LM from the current estimate, chordal init, or the best of both."
+    )
+    max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
+    relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")
+    min_interval_s: float = doc(2.0, "At most one refinement is started per this many seconds.")
+    min_new_loops: int = doc(1, "Loop closures that must arrive before another refinement is triggered.")
+    min_improvement: float = doc(
+        1e-4, "Apply a refinement only if it lowers the graph error by at least this relative amount."
+    )
+    on_shutdown: bool = doc(True, "Run a final refinement when the session closes.")
+
+
+@dataclass
+class StorageConfig:
+    fsync: FsyncPolicy = doc(FsyncPolicy.COMMIT, "When the journal is fsynced: always, commit or never.")
+    snapshot_every_updates: int = doc(500, "Write a snapshot (records + estimate) every this many updates.")
+    snapshots_kept: int = doc(2, "How many snapshots to keep in the session directory.")
+    max_message_bytes: int = doc(64 * 1024 * 1024, "Inbound payloads larger than this are rejected.")
+
+
+@dataclass
+class LoopConfig:
+    tau_co: float = doc(0.75, "Cosine similarity a place-recognition candidate needs (paper: tau_co).")
+    top_k: int = doc(5, "Candidates taken from the descriptor index per keyframe.")
+    temporal_gap: int = doc(30, "Most recent own keyframes excluded from place recognition.")
+
+
+@dataclass
+class TrackingConfig:
+    tau_flow: float = doc(2.5, "Mean optical flow (px) that makes a new keyframe (paper: tau_flow).")
+    n_local: int = doc(15, "Keyframes in the tracker's local window (paper: N_local).")
+
+
+@dataclass
+class SubmapConfig:
+    delta_dist: float = doc(2.0, "Camera distance (m) from the active submap centre that opens a new submap.")
+    delta_vis: float = doc(0.6, "Visible share of the active submap's keyframes below which a new one opens.")
+    w_g: float = doc(1.0, "Distillation weight on occupancy agreement (paper: omega_g).")
+    w_c: float = doc(1.0, "Distillation weight on colour agreement (paper: omega_c).")
+
+
+@dataclass
+class ZenohConfig:
+    prefix: str = doc("msn", "First segment of every key expression.")
+    mode: str = doc("router", "Session mode of the backend: router (embedded) or client (existing routers).")
+    listen: list[str] = doc(["tcp/127.0.0.1:7447"], "Endpoints the backend listens on (loopback by default).")
+    connect: list[str] = doc([], "Routers to connect to instead of (or besides) listening.")
+    multicast_scouting: bool = doc(False, "Zenoh multicast scouting; must stay off on shared machines.")
+    gossip_scouting: bool = doc(False, "Zenoh gossip scouting; must stay off on shared machines.")
+
+
+@dataclass
+class Config:
+    graph: GraphConfig = section(GraphConfig, "Factor graph and iSAM2.")
+    refinement: RefinementConfig = section(RefinementConfig, "Local-to-global batch refinement.")
+    storage: StorageConfig = section(StorageConfig, "Journal, snapshots and session directory.")
+    loops: LoopConfig = section(LoopConfig, "Loop-closure detection thresholds.")
+    tracking: TrackingConfig = section(TrackingConfig, "Front-end tracking thresholds.")
+    submaps: SubmapConfig = section(SubmapConfig, "Neural submap allocation and distillation.")
+    zenoh: ZenohConfig = section(ZenohConfig, "Zenoh transport (loopback only by default).")
+
+
+class ConfigError(ValueError):
+    """A configuration file that does not match the typed schema."""
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{source}: '{key}' must be a mapping, got {type(value).__name__}")
+        return _build(tp, value, key, source)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        allowed = [m.value for m in tp]
+        if value not in allowed:
+            raise ConfigError(f"{source}: '{key}' must be one of {allowed}, got {value!r}")
+        return tp(value)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{source}: '{key}' must be a list, got {type(value).__name__}")
+        return [_coerce(v, item_tp, f"{key}[{i}]", source) for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{source}: '{key}' has an unsupported union type")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: '{key}' must be an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: '{key}' must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{source}: '{key}' has unsupported type {_type_name(tp)}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str, source: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in data.items():
+        full = f"{prefix}.{key}" if prefix else str(key)
+        if key not in names:
+            close = difflib.get_close_matches(str(key), names, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ConfigError(f"{source}: unknown key '{full}'{hint}")
+        kwargs[key] = _coerce(value, hints[key], full, source)
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Config:
+    return _build(Config, data or {}, "", source)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load a preset; keys it leaves out keep their documented defaults."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    return config_from_dict(data, str(path))
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain YAML-ready dict (enums as their values)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = config_to_dict(value)
+        elif isinstance(value, enum.Enum):
+            out[f.name] = value.value
+        elif isinstance(value, list):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def dump_config(cfg: Config) -> str:
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
+def iter_field_docs(cls: type = Config, prefix: str = "") -> typing.Iterator[tuple[str, str]]:
+    """Yield (dotted key, docstring) for every field, nested sections included."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        yield key, f.metadata.get("doc", "")
+        if dataclasses.is_dataclass(hints[f.name]):
+            yield from iter_field_docs(hints[f.name], key)

@@ -1,0 +1,280 @@
+"""iSAM2 wrapper fed with factor records.
+
+Pure core: no Zenoh, no files. One :meth:`GraphCore.update` per batch. Records are the source of truth; the
+iSAM2 object is a cache that :meth:`GraphCore.rebuild` recreates from them, which is also how the core
+recovers from an ``IndeterminantLinearSystemException`` (with a damping prior near the failing key) and how
+a batch refinement result re-seeds it.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors.builders import msg_from_pose3, prior_record, to_gtsam
+from factors.records import FactorKind, FactorRecord, Origin
+from msn_backend.config import GraphConfig
+
+log = logging.getLogger(__name__)
+
+_INDETERMINANT_RE = re.compile(r"near variable\s*\n?\s*(\d+)")
+MAX_RECOVERIES_PER_UPDATE = 8
+
+
+class GraphCoreError(RuntimeError):
+    pass
+
+
+@dataclass
+class UpdateResult:
+    version: int
+    changed_keys: list[int]
+    added_records: list[int]
+    removed_records: list[int]
+    duration_s: float
+    recoveries: list[int] = field(default_factory=list)
+    """Keys near which an indeterminant system was damped during this update."""
+
+
+def isam2_params(cfg: GraphConfig) -> gtsam.ISAM2Params:
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
+    p.relinearizeSkip = cfg.isam2.relinearize_skip
+    p.setFactorization(cfg.isam2.factorization.value)
+    p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(cfg.isam2.wildfire_threshold))
+    return p
+
+
+def indeterminant_key(exc: BaseException) -> int | None:
+    """The key GTSAM names in an IndeterminantLinearSystemException, or None for other errors."""
+    text = str(exc)
+    if "Indeterminant linear system" not in text and "Indeterminate linear system" not in text:
+        return None
+    m = _INDETERMINANT_RE.search(text)
+    return int(m.group(1)) if m else None
+
+
+class GraphCore:
+    def __init__(self, cfg: GraphConfig):
+        self.cfg = cfg
+        self.version = 0
+        self._records: dict[int, FactorRecord] = {}
+        self._slot: dict[int, int] = {}  # record id -> iSAM2 factor index
+        self._isam = gtsam.ISAM2(isam2_params(cfg))
+        # Sorted keys of the graph and iSAM2's delta after the last update, in the same block order, so that
+        # changed keys come from one vector diff instead of an O(n) estimate copy per update.
+        self._keys = np.zeros(0, dtype=np.uint64)
+        self._delta = np.zeros(0)
+        self._next_damping_id = -1  # damping records use negative ids, apart from input records
+        self.removed: list[FactorRecord] = []
+        self.recoveries = 0
+
+    # -- queries ------------------------------------------------------------------------------------------
+
+    @property
+    def records(self) -> list[FactorRecord]:
+        """Active records in insertion order."""
+        return list(self._records.values())
+
+    def record(self, record_id: int) -> FactorRecord:
+        return self._records[record_id]
+
+    def has_key(self, key: int) -> bool:
+        return self._isam.valueExists(key)
+
+    def pose(self, key: int) -> gtsam.Pose3:
+        return self._isam.calculateEstimatePose3(key)
+
+    def estimate(self) -> gtsam.Values:
+        return self._isam.calculateEstimate()
+
+    def keys(self) -> list[int]:
+        return [int(k) for k in self._keys]
+
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        for r in self._records.values():
+            g.add(to_gtsam(r))
+        return g
+
+    def error(self, values: gtsam.Values | None = None) -> float:
+        """GTSAM error (0.5 * sum of squared whitened residuals, robust loss where set) of the active graph."""
+        # iSAM2's own factor graph holds exactly the active records (removed slots are null and skipped).
+        return self._isam.getFactorsUnsafe().error(self.estimate() if values is None else values)
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        return np.asarray(self._isam.marginalCovariance(key))
+
+    # -- updates ------------------------------------------------------------------------------------------
+
+    def update(
+        self,
+        new_records: Iterable[FactorRecord] = (),
+        new_values: dict[int, gtsam.Pose3] | None = None,
+        remove: Iterable[int] = (),
+    ) -> UpdateResult:
+        """One iSAM2 update: add records (with initial values for keys new to the graph), remove records."""
+        t0 = time.perf_counter()
+        new_records = list(new_records)
+        new_values = dict(new_values or {})
+        remove = [rid for rid in remove if rid in self._records]
+        for r in new_records:
+            if r.id in self._records:
+                raise GraphCoreError(f"record {r.id} is already in the graph")
+            for k in r.keys:
+                if k not in new_values and not self._isam.valueExists(k):
+                    raise GraphCoreError(f"record {r.id} ({r.kind}) needs an initial value for key {k}")
+        graph = gtsam.NonlinearFactorGraph()
+        for r in new_records:
+            graph.add(to_gtsam(r))
+        values = gtsam.Values()
+        for k, T in new_values.items():
+            values.insert(k, T)
+        slots_to_remove = [self._slot[rid] for rid in remove]
+        recoveries: list[int] = []
+        try:
+            result = self._isam.update(graph, values, slots_to_remove)
+        except RuntimeError as exc:
+            key = indeterminant_key(exc)
+            if key is None:
+                raise
+            before = self._estimate_with(new_values)
+            for r in new_records:
+                self._records[r.id] = r
+            self._drop(remove)
+            recoveries = self._recover(key, before)
+            changed = self._changed_from_estimates(before)
+        else:
+            for r, slot in zip(new_records, result.getNewFactorsIndices(), strict=True):
+                self._records[r.id] = r
+                self._slot[r.id] = slot
+            self._drop(remove)
+            changed = self._changed_from_delta(new_values)
+        self.version += 1
+        return UpdateResult(
+            version=self.version,
+            changed_keys=changed,
+            added_records=[r.id for r in new_records],
+            removed_records=remove,
+            duration_s=time.perf_counter() - t0,
+            recoveries=recoveries,
+        )
+
+    def rebuild(self, values: gtsam.Values | None = None) -> None:
+        """Fresh iSAM2 from the active records, linearized at ``values`` (default: the current estimate)."""
+        seed = self._estimate_with({}) if values is None else values
+        ordered = list(self._records.values())
+        graph = gtsam.NonlinearFactorGraph()
+        for r in ordered:
+            graph.add(to_gtsam(r))
+        used = gtsam.Values()
+        for k in sorted({k for r in ordered for k in r.keys}):
+            used.insert(k, seed.atPose3(k))
+        isam = gtsam.ISAM2(isam2_params(self.cfg))
+        result = isam.update(graph, used)
+        self._isam = isam
+        self._slot = {r.id: s for r, s in zip(ordered, result.getNewFactorsIndices(), strict=True)}
+
+    def reseed(self, values: gtsam.Values) -> UpdateResult:
+        """Replace the linearization point with a batch result; keys missing from it keep their estimates."""
+        t0 = time.perf_counter()
+        before = self.estimate()
+        seed = gtsam.Values(values)
+        for k in before.keys():  # noqa: SIM118 (gtsam.Values)
+            if not seed.exists(k):
+                seed.insert(k, before.atPose3(k))
+        self.rebuild(seed)
+        self.version += 1
+        return UpdateResult(
+            version=self.version,
+            changed_keys=self._changed_from_estimates(before),
+            added_records=[],
+            removed_records=[],
+            duration_s=time.perf_counter() - t0,
+        )
+
+    # -- internals ----------------------------------------------------------------------------------------
+
+    def _estimate_with(self, new_values: dict[int, gtsam.Pose3]) -> gtsam.Values:
+        est = self.estimate()
+        for k, T in new_values.items():
+            if not est.exists(k):
+                est.insert(k, T)
+        return est
+
+    def _drop(self, record_ids: list[int]) -> None:
+        for rid in record_ids:
+            self.removed.append(self._records.pop(rid))
+            self._slot.pop(rid, None)
+
+    def _recover(self, key: int, seed: gtsam.Values) -> list[int]:
+        """Damp the failing key and rebuild from the records; repeat while other keys fail."""
+        damped: list[int] = []
+        for _ in range(MAX_RECOVERIES_PER_UPDATE):
+            self.recoveries += 1
+            damped.append(key)
+            at = seed.atPose3(key) if seed.exists(key) else gtsam.Pose3()
+            s = self.cfg.damping_sigma
+            damping = prior_record(
+                self._next_damping_id,
+                key,
+                msg_from_pose3(at),
+                np.eye(6) * s * s,
+                kind=FactorKind.DAMPING,
+                origin=Origin(message="recovery"),
+            )
+            self._next_damping_id -= 1
+            self._records[damping.id] = damping
+            log.warning("indeterminant linear system near key %d: damping prior added, rebuilding", key)
+            try:
+                self.rebuild(seed)
+                return damped
+            except RuntimeError as exc:
+                nxt = indeterminant_key(exc)
+                if nxt is None:
+                    raise
+                key = nxt
+        raise GraphCoreError(f"graph stays indeterminant after damping keys {damped}")
+
+    def _changed_from_delta(self, new_values: dict[int, gtsam.Pose3]) -> list[int]:
+        """Keys whose iSAM2 delta moved (every estimate change shows up there), plus new keys.
+
+        A relinearized key gets a reset delta, so it is reported too (a harmless over-report).
+        """
+        old_keys, old_delta = self._keys, self._delta
+        if new_values:
+            added = np.array(sorted(new_values), dtype=np.uint64)
+            appended = old_keys.size == 0 or added[0] > old_keys[-1]  # the common case: ids grow
+            keys = np.concatenate([old_keys, added]) if appended else np.union1d(old_keys, added)
+        else:
+            added = np.zeros(0, dtype=np.uint64)
+            keys = old_keys
+        delta = np.asarray(self._isam.getDelta().vector()).reshape(-1, 6)
+        if delta.shape[0] != keys.size:
+            raise GraphCoreError(f"delta has {delta.shape[0]} blocks for {keys.size} keys (non-Pose3 variable?)")
+        self._keys, self._delta = keys, delta
+        rows_old = np.searchsorted(keys, old_keys)
+        moved = np.abs(delta[rows_old] - old_delta.reshape(-1, 6)).max(axis=1, initial=0.0) > self.cfg.change_tolerance
+        return old_keys[moved].tolist() + added.tolist()
+
+    def _changed_from_estimates(self, before: gtsam.Values) -> list[int]:
+        """Full comparison, for the rare paths that replace iSAM2 (recovery, re-seeding)."""
+        after = self.estimate()
+        self._keys = np.array(after.keys(), dtype=np.uint64)
+        self._delta = np.asarray(self._isam.getDelta().vector()).reshape(-1, 6)
+        mat_after = gtsam.utilities.extractPose3(after)
+        keys_before = np.array(before.keys(), dtype=np.uint64)
+        if keys_before.size == 0:
+            return self.keys()
+        mat_before = gtsam.utilities.extractPose3(before)
+        idx = np.minimum(np.searchsorted(keys_before, self._keys), keys_before.size - 1)
+        known = keys_before[idx] == self._keys
+        diff = np.full(self._keys.size, np.inf)
+        diff[known] = np.abs(mat_after[known] - mat_before[idx[known]]).max(axis=1)
+        return [int(k) for k in self._keys[diff > self.cfg.change_tolerance]]

@@ -1,0 +1,239 @@
+"""Local-to-global refinement: batch Levenberg-Marquardt of the whole graph, in a worker process.
+
+GTSAM holds the GIL for the whole of an optimization, so a batch solve in a thread would stall every other
+Python thread of the graph node. The worker is a separate process fed with factor records (MessagePack,
+no pickle of GTSAM objects); the graph node polls for results and never waits on the incremental path.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import msgspec
+import numpy as np
+
+from factors.builders import array_from_pose3, graph_from_records, pose3_from_array
+from factors.records import FactorRecord
+from msn_backend.config import Initialization, RefinementConfig
+
+
+class RefineRequest(msgspec.Struct):
+    request_id: int
+    records: list[FactorRecord]
+    keys: list[int]
+    poses: bytes
+    """(N, 7) float64 [x y z qx qy qz qw] initial values, in the order of ``keys``."""
+    initialization: str
+    max_iterations: int
+    relative_error_tol: float
+
+
+class RefineReply(msgspec.Struct):
+    request_id: int
+    keys: list[int]
+    poses: bytes
+    initial_error: float
+    final_error: float
+    initialization: str
+    """Which initialization won."""
+    attempts: dict[str, str]
+    """Per initialization: its final error, or why it failed."""
+    iterations: int
+    duration_s: float
+    error: str = ""
+    """Non-empty when every attempt failed."""
+
+
+@dataclass
+class RefineOutcome:
+    values: gtsam.Values | None
+    initial_error: float
+    final_error: float
+    initialization: str
+    attempts: dict[str, str] = field(default_factory=dict)
+    iterations: int = 0
+    duration_s: float = 0.0
+    error: str = ""
+
+
+def values_to_arrays(values: gtsam.Values) -> tuple[list[int], np.ndarray]:
+    keys = list(values.keys())
+    return keys, np.array([array_from_pose3(values.atPose3(k)) for k in keys]).reshape(-1, 7)
+
+
+def arrays_to_values(keys: list[int], poses: np.ndarray) -> gtsam.Values:
+    v = gtsam.Values()
+    for k, row in zip(keys, poses, strict=True):
+        v.insert(k, pose3_from_array(row))
+    return v
+
+
+def chordal_initialization(graph: gtsam.NonlinearFactorGraph) -> gtsam.Values:
+    """Chordal relaxation of the rotations (``gtsam.InitializePose3``), then translations."""
+    return gtsam.InitializePose3.initialize(graph)
+
+
+def _lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, rel_tol: float):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(rel_tol)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    result = opt.optimize()
+    return result, opt.iterations()
+
+
+def refine(
+    records: list[FactorRecord],
+    initial: gtsam.Values,
+    initialization: Initialization,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-7,
+) -> RefineOutcome:
+    """Batch LM over ``records``; with BEST, from the given estimate and from chordal init, keeping the lower."""
+    t0 = time.perf_counter()
+    graph = graph_from_records(records)
+    initial_error = graph.error(initial)
+    starts: list[str] = []
+    if initialization in (Initialization.ODOMETRY, Initialization.BEST):
+        starts.append(Initialization.ODOMETRY.value)
+    if initialization in (Initialization.CHORDAL, Initialization.BEST):
+        starts.append(Initialization.CHORDAL.value)
+    best: tuple[float, gtsam.Values, str, int] | None = None
+    attempts: dict[str, str] = {}
+    for name in starts:
+        try:
+            start = initial if name == Initialization.ODOMETRY.value else chordal_initialization(graph)
+            result, iters = _lm(graph, start, max_iterations, relative_error_tol)
+            err = graph.error(result)
+        except RuntimeError as exc:
+            attempts[name] = f"failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"
+            continue
+        if not np.isfinite(err):
+            attempts[name] = "failed: non-finite error"
+            continue
+        attempts[name] = f"{err:.9g}"
+        if best is None or err < best[0]:
+            best = (err, result, name, iters)
+    if best is None:
+        return RefineOutcome(
+            None, initial_error, initial_error, "", attempts, 0, time.perf_counter() - t0, "all initializations failed"
+        )
+    return RefineOutcome(best[1], initial_error, best[0], best[2], attempts, best[3], time.perf_counter() - t0)
+
+
+def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
+    keys, poses = values_to_arrays(out.values) if out.values is not None else ([], np.zeros((0, 7)))
+    return RefineReply(
+        request_id=request_id,
+        keys=keys,
+        poses=poses.tobytes(),
+        initial_error=out.initial_error,
+        final_error=out.final_error,
+        initialization=out.initialization,
+        attempts=out.attempts,
+        iterations=out.iterations,
+        duration_s=out.duration_s,
+        error=out.error,
+    )
+
+
+# -- worker process --------------------------------------------------------------------------------------
+
+_REQ = msgspec.msgpack.Decoder(RefineRequest)
+_ENC = msgspec.msgpack.Encoder()
+
+
+def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
+    while True:
+        raw = requests.get()
+        if raw is None:
+            return
+        req = _REQ.decode(raw)
+        initial = arrays_to_values(req.keys, np.frombuffer(req.poses).reshape(-1, 7))
+        out = refine(
+            req.records, initial, Initialization(req.initialization), req.max_iterations, req.relative_error_tol
+        )
+        reply = reply_from_outcome(out, req.request_id)
+        replies.put(_ENC.encode(reply))
+
+
+class RefinementWorker:
+    """One batch solve at a time in a spawned process; :meth:`poll` never blocks."""
+
+    def __init__(self, cfg: RefinementConfig):
+        self.cfg = cfg
+        ctx = mp.get_context("spawn")  # never fork a process that runs Zenoh or GTSAM threads
+        self._requests: mp.Queue = ctx.Queue()
+        self._replies: mp.Queue = ctx.Queue()
+        self._proc = ctx.Process(target=_serve, args=(self._requests, self._replies), daemon=True, name="msn-refine")
+        self._proc.start()
+        self._next_id = 1
+        self.in_flight: int | None = None
+        self.started_at = 0.0
+        self._decoder = msgspec.msgpack.Decoder(RefineReply)
+
+    @property
+    def busy(self) -> bool:
+        return self.in_flight is not None
+
+    def submit(self, records: list[FactorRecord], initial: gtsam.Values, initialization: Initialization) -> int:
+        if self.busy:
+            raise RuntimeError("a refinement is already running")
+        if not self._proc.is_alive():
+            raise RuntimeError(f"refinement worker died (exit code {self._proc.exitcode})")
+        keys, poses = values_to_arrays(initial)
+        req = RefineRequest(
+            request_id=self._next_id,
+            records=records,
+            keys=keys,
+            poses=poses.tobytes(),
+            initialization=initialization.value,
+            max_iterations=self.cfg.max_iterations,
+            relative_error_tol=self.cfg.relative_error_tol,
+        )
+        self._requests.put(_ENC.encode(req))
+        self.in_flight = self._next_id
+        self._next_id += 1
+        self.started_at = time.perf_counter()
+        return req.request_id
+
+    def poll(self, timeout: float | None = 0.0) -> RefineReply | None:
+        """The finished reply, if any; ``timeout=None`` waits for the one in flight."""
+        if not self.busy:
+            return None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                raw = self._replies.get(timeout=0.5) if deadline is None else self._replies.get_nowait()
+                break
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    self.in_flight = None
+                    raise RuntimeError(f"refinement worker died (exit code {self._proc.exitcode})") from None
+                if deadline is not None:
+                    if time.monotonic() >= deadline:
+                        return None
+                    time.sleep(min(0.01, max(0.0, deadline - time.monotonic())))
+        self.in_flight = None
+        return self._decoder.decode(raw)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def close(self) -> None:
+        if not self._proc.is_alive():
+            # Nobody reads the pipe any more: do not let interpreter exit wait on the feeder thread.
+            self._requests.cancel_join_thread()
+        else:
+            self._requests.put(None)
+            self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=5)
+        self._requests.close()
+        self._replies.close()

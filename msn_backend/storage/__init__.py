@@ -1,0 +1,1 @@
+"""Persistence adapters: journal, snapshots, session directory."""

@@ -1,0 +1,214 @@
+"""Append-only journal of every accepted input.
+
+Layout: an 8-byte header (``MSNJ`` + format version), then frames of ``u32 length | u32 crc32 | payload``
+(little endian). Payloads are MessagePack-tagged entries. Each frame is written with one ``write`` call, so a
+SIGKILL never leaves a half-written frame behind the page cache; ``fsync`` per :class:`FsyncPolicy` covers
+power loss. A torn or corrupt tail (power cut mid-write) is detected on open, reported, copied aside for
+forensics and cut off; everything before it is kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import threading
+import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+from msn_backend.config import FsyncPolicy
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"MSNJ\x01\x00\x00\x00"
+_FRAME = struct.Struct("<II")
+MAX_FRAME = 1 << 30
+
+
+class MessageEntry(msgspec.Struct, tag="msg"):
+    """An accepted inbound message, as the MessagePack bytes that arrived."""
+
+    message_type: str
+    data: bytes
+
+
+class CommitEntry(msgspec.Struct, tag="commit"):
+    """The messages since the previous commit went into one graph update, which made this version."""
+
+    version: int
+
+
+class RefinementEntry(msgspec.Struct, tag="refine"):
+    """A batch refinement result was applied (re-seeding iSAM2) at this point."""
+
+    keys: list[int]
+    poses: bytes
+    """(N, 7) float64 [x y z qx qy qz qw]."""
+    final_error: float
+    initialization: str
+
+
+Entry = MessageEntry | CommitEntry | RefinementEntry
+_ENC = msgspec.msgpack.Encoder()
+_DEC = msgspec.msgpack.Decoder(Entry)
+
+
+class JournalError(RuntimeError):
+    pass
+
+
+@dataclass
+class TornTail:
+    offset: int
+    """Byte offset of the first bad frame; everything before it is intact."""
+    trailing_bytes: int
+    reason: str
+    saved_to: Path | None = None
+
+
+@dataclass
+class JournalContents:
+    entries: list[Entry] = field(default_factory=list)
+    valid_bytes: int = len(MAGIC)
+    torn: TornTail | None = None
+
+
+def encode_frame(entry: Entry) -> bytes:
+    payload = _ENC.encode(entry)
+    return _FRAME.pack(len(payload), zlib.crc32(payload)) + payload
+
+
+def read_journal(path: Path) -> JournalContents:
+    """Read all intact entries; a bad frame ends the valid prefix and is reported as a torn tail."""
+    data = Path(path).read_bytes()
+    if len(data) < len(MAGIC):
+        if MAGIC.startswith(data):
+            return JournalContents(valid_bytes=0, torn=TornTail(0, len(data), "header incomplete") if data else None)
+        raise JournalError(f"{path}: not an msn-backend journal")
+    if data[: len(MAGIC)] != MAGIC:
+        raise JournalError(f"{path}: not an msn-backend journal (bad header {data[:8]!r})")
+    out = JournalContents()
+    pos = len(MAGIC)
+    while pos < len(data):
+        if len(data) - pos < _FRAME.size:
+            out.torn = TornTail(pos, len(data) - pos, "frame header cut short")
+            break
+        length, crc = _FRAME.unpack_from(data, pos)
+        start, end = pos + _FRAME.size, pos + _FRAME.size + length
+        if length > MAX_FRAME or end > len(data):
+            out.torn = TornTail(pos, len(data) - pos, f"frame of {length} bytes runs past the end of the file")
+            break
+        payload = data[start:end]
+        if zlib.crc32(payload) != crc:
+            out.torn = TornTail(pos, len(data) - pos, "checksum mismatch")
+            break
+        try:
+            out.entries.append(_DEC.decode(payload))
+        except msgspec.DecodeError as exc:
+            out.torn = TornTail(pos, len(data) - pos, f"undecodable entry: {exc}")
+            break
+        pos = end
+        out.valid_bytes = pos
+    return out
+
+
+class Journal:
+    """Appender. Open an existing journal with :meth:`open_existing` to recover its torn tail first."""
+
+    def __init__(self, path: Path, fsync: FsyncPolicy, *, _fd: int | None = None):
+        self.path = Path(path)
+        self.policy = fsync
+        if _fd is None:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+            os.write(fd, MAGIC)
+            os.fsync(fd)
+            self._fd = fd
+        else:
+            self._fd = _fd
+        self._syncer: ThreadPoolExecutor | None = None
+        self._inflight: Future | None = None
+        self.appended = 0
+        """Entries appended by this writer."""
+        self.durable = 0
+        """Entries of this writer known to be on disk (fsynced)."""
+
+    @classmethod
+    def open_existing(cls, path: Path, fsync: FsyncPolicy) -> tuple[Journal, JournalContents]:
+        contents = read_journal(path)
+        if contents.torn is not None:
+            torn = contents.torn
+            data = Path(path).read_bytes()
+            aside = Path(f"{path}.torn-{torn.offset}")
+            aside.write_bytes(data[torn.offset :])
+            torn.saved_to = aside
+            log.warning(
+                "%s: torn record at byte %d (%d trailing bytes, %s); kept %d entries before it, tail saved to %s",
+                path,
+                torn.offset,
+                torn.trailing_bytes,
+                torn.reason,
+                len(contents.entries),
+                aside,
+            )
+            with open(path, "r+b") as f:
+                f.truncate(torn.offset if torn.offset >= len(MAGIC) else 0)
+                if torn.offset < len(MAGIC):
+                    f.write(MAGIC)
+                f.flush()
+                os.fsync(f.fileno())
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        return cls(path, fsync, _fd=fd), contents
+
+    def append(self, entry: Entry) -> None:
+        os.write(self._fd, encode_frame(entry))
+        self.appended += 1
+        if self.policy is FsyncPolicy.ALWAYS:
+            os.fsync(self._fd)
+        if self.policy is not FsyncPolicy.COMMIT:
+            self.durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
+
+    def sync(self) -> None:
+        """Block until everything appended so far is durable."""
+        if self._inflight is not None:
+            self._inflight.result()
+        if self.durable < self.appended:
+            target = self.appended
+            os.fdatasync(self._fd)
+            self.durable = target
+
+    def sync_async(self) -> None:
+        """Group commit: start an fsync of everything appended so far unless one is already running.
+
+        ``durable`` advances when it finishes; acknowledge only entries below ``durable``. fdatasync releases
+        the GIL, so graph updates go on meanwhile and never wait for the disk.
+        """
+        if self.durable >= self.appended or (self._inflight is not None and not self._inflight.done()):
+            return
+        if self._syncer is None:
+            self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-sync")
+        target = self.appended
+        started = threading.Event()
+
+        def run() -> None:
+            started.set()
+            os.fdatasync(self._fd)
+            self.durable = max(self.durable, target)
+
+        self._inflight = self._syncer.submit(run)
+        # Hand the GIL over until the fsync is under way: the caller's next GTSAM call holds the GIL for its
+        # whole duration and would otherwise keep the sync thread from even starting.
+        started.wait()
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            self.sync()
+        if self._syncer is not None:
+            self._syncer.shutdown(wait=True)
+            self._syncer = None
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1

@@ -1,0 +1,72 @@
+"""record -> factor -> record round-trips, for every factor kind and kernel."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.builders import between_record, from_gtsam, msg_from_pose3, prior_record, to_gtsam
+from factors.keys import KeyScheme
+from factors.records import FactorKind, Origin, RobustKernelKind
+
+RNG = np.random.default_rng(7)
+
+
+def random_cov():
+    a = RNG.normal(size=(6, 6))
+    return a @ a.T * 0.01 + 0.01 * np.eye(6)
+
+
+def random_pose():
+    return gtsam.Pose3.Expmap(RNG.normal(size=6))
+
+
+@pytest.mark.parametrize("kind", [FactorKind.ODOMETRY, FactorKind.LOOP, FactorKind.SUBMAP_ANCHOR])
+@pytest.mark.parametrize(
+    "kernel, param",
+    [
+        (RobustKernelKind.NONE, 0.0),
+        (RobustKernelKind.HUBER, 1.345),
+        (RobustKernelKind.CAUCHY, 0.8),
+        (RobustKernelKind.DCS, 2.5),
+    ],
+)
+def test_between_roundtrip(kind, kernel, param):
+    keys = KeyScheme()
+    rec = between_record(
+        3,
+        kind,
+        keys.pose("a", 1),
+        keys.submap("a", 2),
+        msg_from_pose3(random_pose()),
+        random_cov(),
+        kernel,
+        param,
+        Origin("fe", 9, "RelativePose", "a"),
+    )
+    back = from_gtsam(to_gtsam(rec), rec.id, rec.kind, rec.origin)
+    assert back.keys == rec.keys and back.kind == rec.kind and back.kernel == rec.kernel
+    np.testing.assert_allclose(back.measurement.t, rec.measurement.t, atol=1e-12)
+    np.testing.assert_allclose(back.measurement.q, rec.measurement.q, atol=1e-12)
+    np.testing.assert_allclose(back.covariance, rec.covariance, rtol=1e-9, atol=1e-12)
+    assert back.kernel_param == pytest.approx(rec.kernel_param, rel=1e-9)
+
+
+def test_prior_roundtrip_and_error_matches_gtsam():
+    rec = prior_record(0, 5, msg_from_pose3(random_pose()), random_cov())
+    f = to_gtsam(rec)
+    assert isinstance(f, gtsam.PriorFactorPose3)
+    back = from_gtsam(f, 0, FactorKind.PRIOR)
+    np.testing.assert_allclose(back.covariance, rec.covariance, rtol=1e-9, atol=1e-12)
+    v = gtsam.Values()
+    v.insert(5, random_pose())
+    ref = gtsam.PriorFactorPose3(5, f.prior(), gtsam.noiseModel.Gaussian.Covariance(np.reshape(rec.covariance, (6, 6))))
+    assert f.error(v) == pytest.approx(ref.error(v), rel=1e-12)
+
+
+def test_key_scheme_multi_robot():
+    keys = KeyScheme()
+    a, b = keys.pose("alpha", 7), keys.pose("beta", 7)
+    assert a != b and keys.submap("alpha", 7) not in (a, b)
+    assert keys.decode(b) == ("x", "beta", 7)
+    assert keys.describe(keys.submap("alpha", 3)) == "s:alpha:3"
+    assert KeyScheme(["alpha", "beta"]).pose("beta", 7) == b  # same order, same keys

@@ -1,0 +1,118 @@
+import random
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.builders import pose3_from_msg
+from frontends.posegraph import PoseGraphError, plan, read_pose_graph, stream
+from tests.conftest import data_file
+
+
+@pytest.mark.parametrize(
+    "rel, is3d",
+    [
+        ("posegraphs/sphere2500/sphere2500.g2o", True),
+        ("posegraphs/CSAIL/csail.g2o", False),
+        ("posegraphs/kitti_05_2d/kitti_05.g2o", False),
+    ],
+)
+def test_matches_gtsam_reader(rel, is3d):
+    path = data_file(rel)
+    ours = read_pose_graph(path)
+    ref, _ = gtsam.readG2o(str(path), is3d)
+    assert ref.size() == len(ours.edges)
+    for n in range(0, ref.size(), 7):
+        f, e = ref.at(n), ours.edges[n]
+        assert list(f.keys()) == [e.i, e.j]
+        m = pose3_from_msg(e.T_i_j)
+        if is3d:
+            np.testing.assert_allclose(f.measured().matrix(), m.matrix(), atol=1e-12)
+            np.testing.assert_allclose(f.noiseModel().covariance(), e.covariance, rtol=1e-9, atol=1e-15)
+        else:
+            p = f.measured()
+            np.testing.assert_allclose([p.x(), p.y(), p.theta()], [m.x(), m.y(), m.rotation().yaw()], atol=1e-12)
+            idx = [3, 4, 2]
+            np.testing.assert_allclose(f.noiseModel().covariance(), e.covariance[np.ix_(idx, idx)], rtol=1e-9)
+
+
+def test_toro_matches_gtsam():
+    path = data_file("posegraphs/CSAIL/csail.toro")
+    ours = read_pose_graph(path)
+    ref, _ = gtsam.load2D(str(path), None, 0, False, True, gtsam.NoiseFormat.NoiseFormatTORO)
+    g2o = read_pose_graph(data_file("posegraphs/CSAIL/csail.g2o"))
+    assert len(ours.edges) == ref.size() == len(g2o.edges)
+    for a, b in zip(ours.edges, g2o.edges, strict=True):
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+
+
+def test_gtsam_shipped_toro_3d():
+    path = gtsam.findExampleDataFile("sphere2500.txt")
+    ours = read_pose_graph(path)
+    ref, _ = gtsam.readG2o(path, True)
+    for n in (0, 100, ref.size() - 1):
+        np.testing.assert_allclose(
+            ref.at(n).measured().matrix(), pose3_from_msg(ours.edges[n].T_i_j).matrix(), atol=1e-12
+        )
+        np.testing.assert_allclose(ref.at(n).noiseModel().covariance(), ours.edges[n].covariance, rtol=1e-9)
+
+
+def check_stream(graph):
+    sent: set[int] = set()
+    used = []
+    for step in plan(graph):
+        if sent:
+            e = step.odometry
+            assert e is not None and step.pose_id in (e.i, e.j) and ({e.i, e.j} - {step.pose_id}) <= sent
+        for e in step.loops:
+            assert {e.i, e.j} <= sent | {step.pose_id}
+        used.extend([step.odometry] if step.odometry else [])
+        used.extend(step.loops)
+        sent.add(step.pose_id)
+    assert sorted(id(e) for e in used) == sorted(id(e) for e in graph.edges)  # every edge exactly once
+
+
+def test_stream_shuffled_and_reversed_file(tmp_path):
+    src = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    lines = src.read_text().splitlines()
+    rng = random.Random(3)
+    rng.shuffle(lines)
+    (tmp_path / "shuffled.g2o").write_text("\n".join(lines) + "\n")
+    graph = read_pose_graph(tmp_path / "shuffled.g2o")
+    check_stream(graph)
+    batches = list(stream(graph))
+    assert len(batches) == 125 and sum(len(b) for b in batches) == 125 + 297
+
+
+def test_stream_without_vertices_composes_guesses():
+    graph = read_pose_graph(data_file("posegraphs/kitti_05_2d/kitti_05.g2o"))
+    assert not graph.vertices
+    check_stream(graph)
+    steps = plan(graph)
+    assert steps[0].odometry is None and all(s.odometry is not None for s in steps[1:])
+
+
+@pytest.mark.parametrize(
+    "line, reason",
+    [
+        ("EDGE_SE3:QUAT 0 1 1 2 3", "needs 28 numbers"),
+        ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 nan", "non-finite"),
+        ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 0", "zero or non-finite norm"),
+        ("VERTEX_XYZ 3 1 2 3", "unsupported record type"),
+        ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 -1", "not positive definite"),
+        ("EDGE_SE2 a 1 1 0 0 1 0 0 1 0 1", "invalid literal"),
+    ],
+)
+def test_malformed_lines_name_line_and_reason(tmp_path, line, reason):
+    p = tmp_path / "bad.g2o"
+    p.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n" + line + "\n")
+    with pytest.raises(PoseGraphError) as exc:
+        read_pose_graph(p)
+    assert f"{p}:4:" in str(exc.value) and reason in str(exc.value)
+
+
+def test_disconnected_graph(tmp_path):
+    p = tmp_path / "two.g2o"
+    p.write_text("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 5 6 1 0 0 1 0 0 1 0 1\n")
+    with pytest.raises(PoseGraphError, match="not connected"):
+        plan(read_pose_graph(p))

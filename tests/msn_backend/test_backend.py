@@ -1,0 +1,121 @@
+import numpy as np
+import pytest
+from evo.tools import file_interface
+
+from msn_backend import schema
+from msn_backend.backend import Backend, InputRejected, SubmitStatus
+from msn_backend.bench.pgo import encoded_stream, feed
+from msn_backend.schema import EventKind, Keyframe, Pose, RelativeKind, RelativePose
+from tests.conftest import data_file
+
+IDENTITY = Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
+COV = np.diag([1e-2] * 3 + [1e-1] * 3).ravel().tolist()
+
+
+def kf(seq, kf_id, robot="r1", x=0.0):
+    return Keyframe(
+        source=f"fe-{robot}",
+        seq=seq,
+        stamp_ns=kf_id * 10**8,
+        robot=robot,
+        id=kf_id,
+        T_world_cam=Pose(t=[x, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]),
+    )
+
+
+def odo(seq, a, b, robot="r1", kind=RelativeKind.ODOMETRY, **kw):
+    return RelativePose(
+        source=f"fe-{robot}",
+        seq=seq,
+        stamp_ns=b * 10**8,
+        robot=robot,
+        kind=kind,
+        from_id=a,
+        to_id=b,
+        T_from_to=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]),
+        covariance=COV,
+        **kw,
+    )
+
+
+def test_duplicates_and_rejections_lose_nothing(cfg):
+    b = Backend.create(cfg, None, workers=False)
+    assert b.submit(kf(0, 0)) is SubmitStatus.ACCEPTED
+    assert b.submit(kf(0, 0)) is SubmitStatus.DUPLICATE
+    with pytest.raises(InputRejected, match="unknown keyframe r1/7"):
+        b.submit(odo(1, 0, 7))
+    assert b.submit(kf(2, 1, x=1.0)) is SubmitStatus.ACCEPTED
+    assert b.submit(odo(3, 0, 1)) is SubmitStatus.ACCEPTED
+    with pytest.raises(InputRejected, match="different content"):
+        b.submit(kf(4, 1, x=5.0))
+    b.commit()
+    assert len(b.core.keys()) == 2
+    np.testing.assert_allclose(b.core.pose(b.keys.pose("r1", 1)).translation(), [1.0, 0, 0], atol=1e-6)
+    rejected = [e for e in b.events if e.kind is EventKind.INPUT_REJECTED]
+    assert len(rejected) == 2 and rejected[0].seq == 1
+    # seq 1 and 4 were rejected, so the ack stops below them: the front-end keeps them and may re-send.
+    assert b.acked("fe-r1") == 0
+    b.close()
+
+
+def test_out_of_order_odometry_resolves(cfg):
+    b = Backend.create(cfg, None, workers=False)
+    for seq, m in enumerate([kf(0, 0), kf(1, 1), kf(2, 2), odo(3, 1, 2), odo(4, 0, 1)]):
+        b.submit(m)
+        if seq == 3:
+            b.commit()
+            assert not b.core.has_key(b.keys.pose("r1", 2))  # waits for a link to the graph
+    b.commit()
+    np.testing.assert_allclose(b.core.pose(b.keys.pose("r1", 2)).translation(), [2.0, 0, 0], atol=1e-6)
+    b.close()
+
+
+def test_two_robots_joined_by_an_inter_robot_loop(cfg):
+    cfg.graph.loop_kernel = cfg.graph.loop_kernel.NONE
+    b = Backend.create(cfg, None, workers=False)
+    msgs = [
+        kf(0, 0, "a"),
+        kf(1, 1, "a", 1.0),
+        odo(2, 0, 1, "a"),
+        kf(0, 0, "b", 2.3),
+        kf(1, 1, "b", 3.3),
+        odo(2, 0, 1, "b"),
+    ]
+    for m in msgs:
+        b.submit(m)
+    b.commit()
+    loop = odo(3, 1, 0, "b", kind=RelativeKind.LOOP, from_robot="a")  # a/1 -> b/0 is one metre
+    b.submit(loop)
+    b.commit()
+    pb0 = b.core.pose(b.keys.pose("b", 0)).translation()
+    np.testing.assert_allclose(pb0, [2.0, 0, 0], atol=1e-3)
+    b.close()
+
+
+def test_session_directory(cfg, tmp_path):
+    path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    feed(b, encoded_stream(path, cfg))
+    b.flush()
+    assert b.acked("graph-replay") == b.stats.messages - 1
+    summary = b.close()
+    assert (run / "config.yaml").is_file() and (run / "journal.msnj").is_file() and (run / "summary.json").is_file()
+    snap = b.session.latest_snapshot()
+    assert snap is not None and len(snap.records) == summary["factors"] and len(snap.keys) == summary["poses"]
+    traj = file_interface.read_tum_trajectory_file(str(run / "trajectory_robot.tum"))
+    assert traj.num_poses == summary["poses"]
+    est = b.core.estimate()
+    np.testing.assert_allclose(traj.positions_xyz[-1], est.atPose3(b.keys.pose("robot", 8)).translation(), atol=1e-6)
+    with pytest.raises(Exception, match="not empty"):
+        Backend.create(cfg, run)
+
+
+def test_wire_roundtrip_into_backend(cfg):
+    """Messages go through encode/decode exactly as they would arrive over Zenoh."""
+    b = Backend.create(cfg, None, workers=False)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        raw = schema.encode(m)
+        b.submit(schema.decode_with_encoding(raw, schema.encoding_of(type(m))), raw=raw)
+    assert b.commit() is not None
+    b.close()

@@ -1,0 +1,69 @@
+import dataclasses
+
+import pytest
+
+from msn_backend.config import (
+    DEFAULT_CONFIG_PATH,
+    Config,
+    ConfigError,
+    FsyncPolicy,
+    config_from_dict,
+    dump_config,
+    iter_field_docs,
+    load_config,
+)
+
+
+def test_default_file_matches_dataclass_defaults():
+    assert load_config(DEFAULT_CONFIG_PATH) == Config()
+
+
+def test_every_field_is_documented():
+    undocumented = [key for key, text in iter_field_docs() if not text.strip()]
+    assert undocumented == []
+
+
+def test_paper_thresholds():
+    c = load_config()
+    assert (c.loops.tau_co, c.tracking.tau_flow, c.tracking.n_local) == (0.75, 2.5, 15)
+    assert (c.submaps.delta_dist, c.submaps.delta_vis) == (2.0, 0.6)
+
+
+def test_unknown_key_names_key_and_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("graph:\n  isam2:\n    relinearize_thresh: 0.1\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    msg = str(exc.value)
+    assert str(p) in msg and "graph.isam2.relinearize_thresh" in msg and "relinearize_threshold" in msg
+
+
+@pytest.mark.parametrize(
+    "data, key",
+    [
+        ({"graph": {"prior_sigma_rot": "small"}}, "graph.prior_sigma_rot"),
+        ({"storage": {"fsync": "sometimes"}}, "storage.fsync"),
+        ({"refinement": {"enabled": 1}}, "refinement.enabled"),
+        ({"storage": {"snapshot_every_updates": 2.5}}, "storage.snapshot_every_updates"),
+        ({"zenoh": {"listen": "tcp/127.0.0.1:7447"}}, "zenoh.listen"),
+        ({"graph": 3}, "graph"),
+    ],
+)
+def test_mistyped_values(data, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        config_from_dict(data, "x.yaml")
+
+
+def test_enum_and_roundtrip(tmp_path):
+    c = config_from_dict({"storage": {"fsync": "always"}, "graph": {"loop_kernel": "cauchy"}})
+    assert c.storage.fsync is FsyncPolicy.ALWAYS
+    p = tmp_path / "c.yaml"
+    p.write_text(dump_config(c))
+    assert load_config(p) == c
+    assert dataclasses.asdict(load_config(p)) == dataclasses.asdict(c)
+
+
+def test_zenoh_defaults_are_loopback_without_scouting():
+    z = Config().zenoh
+    assert not z.multicast_scouting and not z.gossip_scouting
+    assert all(e.startswith("tcp/127.0.0.1:") for e in z.listen)

@@ -1,0 +1,105 @@
+import gtsam
+import numpy as np
+import pytest
+
+from factors.builders import between_record, graph_from_records, msg_from_pose3, prior_record
+from factors.records import FactorKind
+from msn_backend.backend import Backend
+from msn_backend.bench.pgo import encoded_stream, feed
+from msn_backend.graph.core import GraphCore
+from tests.conftest import data_file
+
+COV = np.diag([1e-2] * 3 + [1e-1] * 3)
+
+
+def poses_of(values: gtsam.Values) -> np.ndarray:
+    return gtsam.utilities.extractPose3(values)
+
+
+def chain_records(n: int, step=(1.0, 0.0, 0.0)):
+    recs = [prior_record(0, 0, msg_from_pose3(gtsam.Pose3()), np.eye(6) * 1e-12)]
+    values = {0: gtsam.Pose3()}
+    T = gtsam.Pose3(gtsam.Rot3.Yaw(0.1), np.array(step))
+    for i in range(1, n):
+        recs.append(between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(T), COV))
+        values[i] = values[i - 1].compose(T)
+    return recs, values
+
+
+def test_changed_keys_cover_every_moved_estimate(cfg):
+    recs, values = chain_records(30)
+    core = GraphCore(cfg.graph)
+    core.update(recs[:2], {0: values[0], 1: values[1]})
+    for i in range(2, 30):
+        before = core.estimate()
+        new = [recs[i]]
+        if i % 7 == 0:  # a loop closure that disagrees with odometry moves many poses
+            wrong = gtsam.Pose3(gtsam.Rot3(), np.array([0.5, 0.3, 0.0])).compose(values[i].between(values[0]))
+            new.append(between_record(100 + i, FactorKind.LOOP, i, 0, msg_from_pose3(wrong), COV))
+        result = core.update(new, {i: core.pose(i - 1).compose(values[i - 1].between(values[i]))})
+        after = core.estimate()
+        moved = {
+            k
+            for k in before.keys()  # noqa: SIM118 (gtsam.Values)
+            if np.abs(before.atPose3(k).matrix() - after.atPose3(k).matrix()).max() > cfg.graph.change_tolerance
+        }
+        assert moved <= set(result.changed_keys), f"update {i} missed {moved - set(result.changed_keys)}"
+        assert i in result.changed_keys
+        if i % 7 == 0:
+            assert len(result.changed_keys) > i // 2
+
+
+def test_graph_rebuilt_from_records_equals_live(cfg):
+    path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    backend = Backend.create(cfg, None, workers=False)
+    feed(backend, encoded_stream(path, cfg))
+    live = backend.core.estimate()
+    graph = graph_from_records(backend.core.records)
+    assert graph.size() == len(backend.core.records)
+    assert graph.error(live) == pytest.approx(backend.core.error(), rel=1e-12)
+    live_error = backend.core.error()
+    # A core rebuilt from the records alone, linearized where the live one is, solves the same problem:
+    # one more Gauss-Newton step from the same point, so it is no worse, and rebuilding is deterministic.
+    backend.core.rebuild(live)
+    first = poses_of(backend.core.estimate())
+    assert backend.core.error() <= live_error * (1 + 1e-9)
+    np.testing.assert_allclose(first, poses_of(live), atol=0.2)
+    backend.core.rebuild(live)
+    np.testing.assert_array_equal(poses_of(backend.core.estimate()), first)
+
+
+def test_removing_a_loop_restores_the_estimate_without_it(cfg):
+    recs, values = chain_records(12)
+    init = dict(values)
+    clean = GraphCore(cfg.graph)
+    clean.update(recs, init)
+    clean.update()
+    wrong = gtsam.Pose3(gtsam.Rot3.Yaw(0.4), np.array([3.0, -2.0, 0.5]))
+    bad = between_record(50, FactorKind.LOOP, 11, 2, msg_from_pose3(wrong), COV * 0.1)
+    core = GraphCore(cfg.graph)
+    core.update(recs, init)
+    core.update([bad])
+    distorted = poses_of(core.estimate())
+    assert np.abs(distorted - poses_of(clean.estimate())).max() > 0.1
+    result = core.update(remove=[bad.id])
+    assert result.removed_records == [bad.id] and bad.id not in {r.id for r in core.records}
+    for _ in range(3):  # let iSAM2 relinearize what the bad loop dragged away
+        core.update()
+    np.testing.assert_allclose(poses_of(core.estimate()), poses_of(clean.estimate()), atol=1e-4)
+
+
+def test_indeterminant_system_is_damped_not_fatal(cfg):
+    core = GraphCore(cfg.graph)
+    recs, values = chain_records(3)
+    core.update(recs, values)
+    # Keys 10 and 11 are tied to each other but to nothing that fixes them: iSAM2 cannot solve this.
+    floating = between_record(9, FactorKind.LOOP, 10, 11, msg_from_pose3(gtsam.Pose3()), COV)
+    result = core.update([floating], {10: gtsam.Pose3(), 11: gtsam.Pose3()})
+    assert result.recoveries, "expected a recovery"
+    assert any(r.kind is FactorKind.DAMPING for r in core.records)
+    assert core.has_key(10) and core.has_key(11)
+    assert core.recoveries >= 1
+    # The graph keeps working afterwards.
+    more = between_record(12, FactorKind.ODOMETRY, 2, 3, recs[1].measurement, COV)
+    core.update([more], {3: core.pose(2).compose(gtsam.Pose3(gtsam.Rot3.Yaw(0.1), np.array([1.0, 0, 0])))})
+    assert core.has_key(3)

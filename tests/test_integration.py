@@ -1,0 +1,66 @@
+"""End to end: a real pose graph streamed through the real backend (worker process, journal, iSAM2)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from msn_backend.bench import pgo
+from tests.conftest import data_file
+
+
+def test_small_grid_streamed_matches_batch_lm(cfg, tmp_path):
+    path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    result = pgo.run(path, cfg, run_dir=tmp_path / "run", baseline=False)
+    assert result["poses"] == 125 and result["factors"] == 297 + 1
+    assert result["error_ratio"] <= 1.001
+    assert result["refinements_started"] >= 1
+    assert (tmp_path / "run" / "journal.msnj").is_file()
+
+
+@pytest.mark.parametrize("kernel", ["none"])
+def test_bench_cli_prints_json_last(tmp_path, kernel):
+    path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text(f"graph:\n  loop_kernel: {kernel}\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", "bench", "pgo", str(path), "--json", "--config", str(cfg_file)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in [
+        "benchmark",
+        "dataset",
+        "poses",
+        "factors",
+        "final_error",
+        "batch_error",
+        "error_ratio",
+        "p50_update_ms",
+        "p99_update_ms",
+        "total_s",
+        "raw_isam2_total_s",
+        "overhead_ratio",
+        "refinements",
+    ]:
+        assert key in result, key
+    assert result["benchmark"] == "pgo" and result["poses"] == 9
+    # With no kernel the graph is the plain least-squares one GTSAM's own LM solves (SOURCE.md: 9.31391).
+    assert result["batch_error"] == pytest.approx(9.31391, rel=1e-4)
+    assert result["error_ratio"] <= 1.001
+
+
+def test_cli_rejects_bad_config(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("graph:\n  kernal: huber\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", "config", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "graph.kernal" in out.stderr
