@@ -51,6 +51,8 @@ refinement:
 storage:
   # When the journal is fsynced: always, commit or never.
   fsync: commit
+  # Group commit: at most one journal fsync per this interval; acks wait for it (commit policy).
+  fsync_interval_ms: 10.0
   # Write a snapshot (records + estimate) every this many updates.
   snapshot_every_updates: 500
   # How many snapshots to keep in the session directory.

@@ -86,6 +86,12 @@ def _covariance_of(model) -> np.ndarray:
 # -- records ---------------------------------------------------------------------------------------------
 
 
+def _flat36(covariance: list[float] | np.ndarray) -> list[float]:
+    if isinstance(covariance, list):
+        return [float(v) for v in covariance]
+    return np.asarray(covariance, dtype=float).ravel().tolist()
+
+
 def between_record(
     record_id: int,
     kind: FactorKind,
@@ -102,7 +108,7 @@ def between_record(
         kind=kind,
         keys=[key_from, key_to],
         measurement=T_from_to,
-        covariance=[float(v) for v in np.asarray(covariance, dtype=float).ravel()],
+        covariance=_flat36(covariance),
         kernel=kernel,
         kernel_param=float(kernel_param),
         origin=origin,
@@ -122,7 +128,7 @@ def prior_record(
         kind=kind,
         keys=[key],
         measurement=T_world_x,
-        covariance=[float(v) for v in np.asarray(covariance, dtype=float).ravel()],
+        covariance=_flat36(covariance),
         origin=origin,
     )
 

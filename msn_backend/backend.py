@@ -30,7 +30,7 @@ from factors.covariance import isotropic
 from factors.keys import KeyScheme
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
-from msn_backend.config import Config
+from msn_backend.config import Config, load_config
 from msn_backend.graph.core import GraphCore, UpdateResult
 from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine, reply_from_outcome
 from msn_backend.schema import Event, EventKind, Keyframe, LoopCandidate, PosePrior, RelativePose, SchemaError
@@ -41,7 +41,7 @@ from msn_backend.storage.journal import (
     MessageEntry,
     RefinementEntry,
 )
-from msn_backend.storage.session import KeyframeInfo, SessionDir, Snapshot
+from msn_backend.storage.session import CONFIG, KeyframeInfo, SessionDir, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -139,13 +139,22 @@ class Backend:
         if run_dir is None:
             return cls(cfg, None, None, workers=workers)
         session = SessionDir.create(run_dir, cfg, overwrite=overwrite)
-        return cls(cfg, session, Journal(session.journal_path, cfg.storage.fsync), workers=workers)
+        journal = Journal(session.journal_path, cfg.storage.fsync, min_interval_s=cfg.storage.fsync_interval_ms / 1e3)
+        return cls(cfg, session, journal, workers=workers)
 
     @classmethod
-    def resume(cls, cfg: Config, run_dir: str | Path, *, workers: bool = True) -> Backend:
-        """Rebuild the graph from the journal of ``run_dir`` and carry on appending to it."""
+    def resume(cls, run_dir: str | Path, cfg: Config | None = None, *, workers: bool = True) -> Backend:
+        """Rebuild the graph from the journal of ``run_dir`` and carry on appending to it.
+
+        The session's own ``config.yaml`` is used unless ``cfg`` is given: the same journal under the same
+        config gives the same graph.
+        """
         session = SessionDir.open(run_dir)
-        journal, contents = Journal.open_existing(session.journal_path, cfg.storage.fsync)
+        if cfg is None:
+            cfg = load_config(session.path / CONFIG)
+        journal, contents = Journal.open_existing(
+            session.journal_path, cfg.storage.fsync, min_interval_s=cfg.storage.fsync_interval_ms / 1e3
+        )
         backend = cls(cfg, session, journal, workers=workers)
         backend.replay(contents)
         return backend
@@ -514,6 +523,7 @@ class Backend:
         """Highest contiguous seq of ``source`` that is durable in the journal: what an Ack may cover."""
         if self.journal is None:
             return self.seqs.contiguous.get(source, -1)
+        self.journal.sync_async()  # whoever waits for acks keeps the group commit moving
         durable = self.journal.durable
         while self._ack_points and self._ack_points[0][0] <= durable:
             self._acked = self._ack_points.popleft()[1]

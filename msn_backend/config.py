@@ -96,6 +96,9 @@ class RefinementConfig:
 @dataclass
 class StorageConfig:
     fsync: FsyncPolicy = doc(FsyncPolicy.COMMIT, "When the journal is fsynced: always, commit or never.")
+    fsync_interval_ms: float = doc(
+        10.0, "Group commit: at most one journal fsync per this interval; acks wait for it (commit policy)."
+    )
     snapshot_every_updates: int = doc(500, "Write a snapshot (records + estimate) every this many updates.")
     snapshots_kept: int = doc(2, "How many snapshots to keep in the session directory.")
     max_message_bytes: int = doc(64 * 1024 * 1024, "Inbound payloads larger than this are rejected.")

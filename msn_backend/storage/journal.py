@@ -13,6 +13,7 @@ import logging
 import os
 import struct
 import threading
+import time
 import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -119,9 +120,11 @@ def read_journal(path: Path) -> JournalContents:
 class Journal:
     """Appender. Open an existing journal with :meth:`open_existing` to recover its torn tail first."""
 
-    def __init__(self, path: Path, fsync: FsyncPolicy, *, _fd: int | None = None):
+    def __init__(self, path: Path, fsync: FsyncPolicy, *, min_interval_s: float = 0.0, _fd: int | None = None):
         self.path = Path(path)
         self.policy = fsync
+        self.min_interval_s = min_interval_s
+        self._last_sync_start = -1e9
         if _fd is None:
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
             os.write(fd, MAGIC)
@@ -137,7 +140,9 @@ class Journal:
         """Entries of this writer known to be on disk (fsynced)."""
 
     @classmethod
-    def open_existing(cls, path: Path, fsync: FsyncPolicy) -> tuple[Journal, JournalContents]:
+    def open_existing(
+        cls, path: Path, fsync: FsyncPolicy, *, min_interval_s: float = 0.0
+    ) -> tuple[Journal, JournalContents]:
         contents = read_journal(path)
         if contents.torn is not None:
             torn = contents.torn
@@ -161,7 +166,7 @@ class Journal:
                 f.flush()
                 os.fsync(f.fileno())
         fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-        return cls(path, fsync, _fd=fd), contents
+        return cls(path, fsync, min_interval_s=min_interval_s, _fd=fd), contents
 
     def append(self, entry: Entry) -> None:
         os.write(self._fd, encode_frame(entry))
@@ -188,6 +193,10 @@ class Journal:
         """
         if self.durable >= self.appended or (self._inflight is not None and not self._inflight.done()):
             return
+        now = time.monotonic()
+        if now - self._last_sync_start < self.min_interval_s:
+            return
+        self._last_sync_start = now
         if self._syncer is None:
             self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-sync")
         target = self.appended

@@ -67,7 +67,7 @@ def test_replaying_a_journal_gives_the_same_graph(cfg, tmp_path):
     feed(live, encoded_stream(path, cfg))
     live.close()
     assert live.stats.refinements_started >= 1
-    replayed = Backend.resume(cfg, run, workers=False)
+    replayed = Backend.resume(run, workers=False)
     assert [r.id for r in replayed.core.records] == [r.id for r in live.core.records]
     assert replayed.core.records == live.core.records
     np.testing.assert_array_equal(poses_of(replayed.core.estimate()), poses_of(live.core.estimate()))
@@ -89,7 +89,7 @@ def test_resume_after_torn_write_keeps_everything_before(cfg, tmp_path):
     with open(journal, "ab") as f:
         f.write(b"\xff\xff\x00\x00torn")
         os.fsync(f.fileno())
-    resumed = Backend.resume(cfg, run, workers=False)
+    resumed = Backend.resume(run, workers=False)
     assert resumed.stats.messages == n_messages
     assert len(resumed.core.keys()) == len(batches)
     assert any("torn" in e.message for e in resumed.events)
