@@ -34,7 +34,7 @@ refinement:
   # Run batch refinement of the whole graph in a worker process.
   enabled: true
   # Start batch LM from the current estimate, chordal init, or the best of both.
-  initialization: odometry
+  initialization: best
   # Levenberg-Marquardt iteration limit.
   max_iterations: 100
   # Levenberg-Marquardt relative error tolerance.

@@ -11,6 +11,7 @@ from __future__ import annotations
 import enum
 import logging
 import time
+import zlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -119,8 +120,12 @@ class Backend:
         self.update_latencies_s: list[float] = []
         self.refinement_history: list[dict] = []
         self._next_record_id = 0
+        self._digests: dict[tuple[str, int], int] = {}  # (source, seq) -> crc32, to tell re-sends from reuse
         self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
         self._robots_with_prior: set[str] = set()
+        self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
+        self._joined: set[str] = set()  # robots tied to the first robot's map (their weak prior is gone)
+        self._robot_links: set[tuple[str, str]] = set()
         self._replaying = False
         self._last_refine_start = -np.inf
         self._worker: RefinementWorker | None = None
@@ -163,7 +168,7 @@ class Backend:
         """Apply journaled entries in order, without journaling them again."""
         if contents.torn is not None:
             t = contents.torn
-            self._emit(
+            self.emit(
                 EventKind.RECOVERY,
                 f"journal torn at byte {t.offset} ({t.reason}); {t.trailing_bytes} bytes skipped",
                 offset=t.offset,
@@ -182,7 +187,7 @@ class Backend:
         finally:
             self._replaying = False
         self._journal_entries = len(contents.entries)
-        self._emit(
+        self.emit(
             EventKind.RECOVERY, f"replayed {len(contents.entries)} journal entries", entries=len(contents.entries)
         )
 
@@ -233,14 +238,25 @@ class Backend:
 
         Raises :class:`InputRejected` (nothing is journaled or changed) when the message cannot be used.
         """
+        raw = raw if raw is not None else schema.encode(msg)
+        digest = zlib.crc32(raw)
         if self.seqs.seen(msg.source, msg.seq):
+            if self._digests.get((msg.source, msg.seq), digest) != digest:
+                self.stats.rejected += 1
+                exc = InputRejected(
+                    msg, "seq", f"seq {msg.seq} of {msg.source} was already used by a different message"
+                )
+                self.emit(
+                    EventKind.INPUT_REJECTED, str(exc), robot=msg.robot, source=msg.source, seq=msg.seq, field="seq"
+                )
+                raise exc
             self.stats.duplicates += 1
             return SubmitStatus.DUPLICATE
         try:
             records, keyframe = self._records_for(msg)
         except (InputRejected, SchemaError) as exc:
             self.stats.rejected += 1
-            self._emit(
+            self.emit(
                 EventKind.INPUT_REJECTED,
                 str(exc),
                 robot=msg.robot,
@@ -250,11 +266,18 @@ class Backend:
             )
             raise
         if self.journal is not None and not self._replaying:
-            self.journal.append(MessageEntry(type(msg).__name__, raw if raw is not None else schema.encode(msg)))
+            self.journal.append(MessageEntry(type(msg).__name__, raw))
             self._journal_entries += 1
         self.seqs.add(msg.source, msg.seq)
+        self._digests[(msg.source, msg.seq)] = digest
         if keyframe is not None:
             self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
+            if records:  # the gauge prior of a robot's first keyframe
+                if self._robots_with_prior:
+                    self._weak_priors[keyframe.robot] = records[0].id
+                else:
+                    self._joined.add(keyframe.robot)
+                self._robots_with_prior.add(keyframe.robot)
         for r in records:
             self._waiting.append(r)
             if r.kind is FactorKind.LOOP:
@@ -295,7 +318,6 @@ class Backend:
                 )
                 origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
                 records.append(prior_record(self._rid(), key, msg.T_world_cam, cov, origin=origin))
-                self._robots_with_prior.add(msg.robot)
             return records, kf
         if isinstance(msg, RelativePose):
             (ra, ia), (rb, ib) = schema.endpoints(msg)
@@ -366,9 +388,10 @@ class Backend:
         ready, values = self._initial_values()
         result = None
         if ready:
-            result = self.core.update(ready, values)
+            ready, remove = self._join_robots(ready)
+            result = self.core.update(ready, values, remove=remove)
             for key in result.recoveries:
-                self._emit(
+                self.emit(
                     EventKind.RECOVERY,
                     f"indeterminant linear system near {self.keys.describe(key)}: damped and rebuilt",
                     key=key,
@@ -381,6 +404,38 @@ class Backend:
             self.update_latencies_s.append(time.perf_counter() - t0)
             self._after_update()
         return result
+
+    def _join_robots(self, ready: list[FactorRecord]) -> tuple[list[FactorRecord], list[int]]:
+        """Drop the weak gauge prior of every robot that inter-robot factors now tie to the first robot's map.
+
+        The weak prior only keeps a lone robot's graph solvable; once a loop places it in the shared map, the
+        prior would just pull it towards its own arbitrary start.
+        """
+        for r in ready:
+            if r.is_between:
+                ra, rb = self.keys.decode(r.keys[0])[1], self.keys.decode(r.keys[1])[1]
+                if ra != rb:
+                    self._robot_links.add((ra, rb))
+        if not self._robot_links or not self._joined:
+            return ready, []
+        component = set(self._joined)
+        grew = True
+        while grew:
+            grew = False
+            for a, b in self._robot_links:
+                if (a in component) != (b in component):
+                    component |= {a, b}
+                    grew = True
+        drop = [self._weak_priors.pop(robot) for robot in component - self._joined if robot in self._weak_priors]
+        for robot in sorted(component - self._joined):
+            self.emit(
+                EventKind.ROBOT_JOINED,
+                f"robot {robot} joined the shared map; its weak gauge prior is removed",
+                robot=robot,
+            )
+        self._joined = component
+        dropped = set(drop)
+        return [r for r in ready if r.id not in dropped], drop
 
     def _after_update(self) -> None:
         every = self.cfg.storage.snapshot_every_updates
@@ -403,7 +458,7 @@ class Backend:
 
     def _worker_failed(self, exc: Exception) -> None:
         log.error("refinement worker failed: %s; continuing without background refinement", exc)
-        self._emit(EventKind.REFINEMENT, f"refinement worker failed: {exc}; continuing incrementally only")
+        self.emit(EventKind.REFINEMENT, f"refinement worker failed: {exc}; continuing incrementally only")
         self._worker.close()
         self._worker = None
 
@@ -431,7 +486,7 @@ class Backend:
         if reply.error:
             entry["reason"] = reply.error
             self.refinement_history.append(entry)
-            self._emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **_flat(reply.attempts))
+            self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **_flat(reply.attempts))
             return
         poses = np.frombuffer(reply.poses).reshape(-1, 7)
         candidate = self._merged(arrays_to_values(reply.keys, poses))
@@ -450,7 +505,7 @@ class Backend:
         else:
             entry["reason"] = "no significant improvement over the incremental estimate"
         self.refinement_history.append(entry)
-        self._emit(
+        self.emit(
             EventKind.REFINEMENT,
             f"refinement {'applied' if entry['applied'] else 'not applied'}: error {current:.6g} -> {proposed:.6g}",
             error_before=current,
@@ -473,7 +528,7 @@ class Backend:
 
     # -- outputs ------------------------------------------------------------------------------------------
 
-    def _emit(self, kind: EventKind, message: str, *, robot: str = "", source: str = "", seq: int = -1, **details):
+    def emit(self, kind: EventKind, message: str, *, robot: str = "", source: str = "", seq: int = -1, **details):
         ev = Event(
             stamp_ns=time.time_ns(),
             kind=kind,

@@ -99,6 +99,25 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from msn_backend.service import serve
+
+    cfg = load_config(args.config)
+    return serve(cfg, args.run_dir, resume=args.resume, listen=args.listen or None, zenoh_file=args.zenoh_config)
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from msn_backend.inspect import summarize
+
+    report = summarize(args.run_dir)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for k, v in report.items():
+            print(f"{k:18s} {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msn-backend", description="SLAM backend: one iSAM2 graph fed over Zenoh.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -111,6 +130,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--run-dir", default="runs/demo", help="session directory to write")
     d.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("serve", help="run the backend as a Zenoh service (embedded router on loopback)")
+    s.add_argument("--config", help="config preset (default configs/default.yaml)")
+    s.add_argument("--run-dir", required=True, help="session directory")
+    s.add_argument("--resume", action="store_true", help="rebuild the graph from the run directory's journal")
+    s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
+    s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
+    s.set_defaults(func=cmd_serve)
+
+    i = sub.add_parser("inspect", help="summarize a session directory")
+    i.add_argument("run_dir")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=cmd_inspect)
 
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
     b.add_argument("what", choices=["pgo"], help="pgo: pose-graph streaming vs bare iSAM2 and batch LM")

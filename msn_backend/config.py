@@ -44,7 +44,8 @@ class FsyncPolicy(enum.StrEnum):
 
 
 class Initialization(enum.StrEnum):
-    ODOMETRY = "odometry"
+    ESTIMATE = "estimate"
+    """From the values given (the current estimate, or in the benchmark the odometry chain)."""
     CHORDAL = "chordal"
     BEST = "best"
 
@@ -81,7 +82,7 @@ class GraphConfig:
 class RefinementConfig:
     enabled: bool = doc(True, "Run batch refinement of the whole graph in a worker process.")
     initialization: Initialization = doc(
-        Initialization.ODOMETRY, "Start batch LM from the current estimate, chordal init, or the best of both."
+        Initialization.BEST, "Start batch LM from the current estimate, chordal init, or the best of both."
     )
     max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
     relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")

@@ -51,6 +51,7 @@ class EventKind(enum.StrEnum):
     REFINEMENT = "refinement"
     FRONTEND_ONLINE = "frontend_online"
     FRONTEND_OFFLINE = "frontend_offline"
+    ROBOT_JOINED = "robot_joined"
 
 
 class Pose(msgspec.Struct, frozen=True):

@@ -114,11 +114,12 @@ def run(
     robot = backend.keys.robots[0]
     records = backend.core.records
     final_error = backend.core.error()
-    batch = {}
     odo = odometry_initialization(path, cfg, lambda i: backend.keys.pose(robot, i))
-    for init in (Initialization.ODOMETRY, Initialization.CHORDAL):
-        outcome = refine(records, odo, init, cfg.refinement.max_iterations, cfg.refinement.relative_error_tol)
-        batch[init.value] = outcome
+    rc = cfg.refinement
+    batch = {  # "odometry": LM from the composed odometry chain; "chordal": from gtsam.InitializePose3
+        "odometry": refine(records, odo, Initialization.ESTIMATE, rc.max_iterations, rc.relative_error_tol),
+        "chordal": refine(records, odo, Initialization.CHORDAL, rc.max_iterations, rc.relative_error_tol),
+    }
     best_name = min((n for n in batch if batch[n].values is not None), key=lambda n: batch[n].final_error)
     batch_error = batch[best_name].final_error
 
@@ -128,7 +129,7 @@ def run(
         final_error=final_error,
         batch_error=batch_error,
         batch_init=best_name,
-        batch_attempts={n: o.attempts.get(n, o.error) for n, o in batch.items()},
+        batch_attempts={n: next(iter(o.attempts.values()), o.error) for n, o in batch.items()},
         error_ratio=final_error / batch_error if batch_error > 0 else float("nan"),
         p50_update_ms=summary["p50_update_ms"],
         p99_update_ms=summary["p99_update_ms"],

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -98,15 +99,15 @@ def refine(
     graph = graph_from_records(records)
     initial_error = graph.error(initial)
     starts: list[str] = []
-    if initialization in (Initialization.ODOMETRY, Initialization.BEST):
-        starts.append(Initialization.ODOMETRY.value)
+    if initialization in (Initialization.ESTIMATE, Initialization.BEST):
+        starts.append(Initialization.ESTIMATE.value)
     if initialization in (Initialization.CHORDAL, Initialization.BEST):
         starts.append(Initialization.CHORDAL.value)
     best: tuple[float, gtsam.Values, str, int] | None = None
     attempts: dict[str, str] = {}
     for name in starts:
         try:
-            start = initial if name == Initialization.ODOMETRY.value else chordal_initialization(graph)
+            start = initial if name == Initialization.ESTIMATE.value else chordal_initialization(graph)
             result, iters = _lm(graph, start, max_iterations, relative_error_tol)
             err = graph.error(result)
         except RuntimeError as exc:
@@ -148,8 +149,15 @@ _ENC = msgspec.msgpack.Encoder()
 
 
 def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
+    # The graph node owns this process: a Ctrl-C or SIGTERM for the process group is the parent's to handle
+    # (it finishes with a final refinement here), and a dead parent closes the pipe, which ends the loop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     while True:
-        raw = requests.get()
+        try:
+            raw = requests.get()
+        except (EOFError, OSError):
+            return
         if raw is None:
             return
         req = _REQ.decode(raw)
@@ -233,7 +241,7 @@ class RefinementWorker:
             self._requests.put(None)
             self._proc.join(timeout=10)
             if self._proc.is_alive():
-                self._proc.terminate()
+                self._proc.kill()
                 self._proc.join(timeout=5)
         self._requests.close()
         self._replies.close()

@@ -88,7 +88,8 @@ def test_two_robots_joined_by_an_inter_robot_loop(cfg):
     b.submit(loop)
     b.commit()
     pb0 = b.core.pose(b.keys.pose("b", 0)).translation()
-    np.testing.assert_allclose(pb0, [2.0, 0, 0], atol=1e-3)
+    np.testing.assert_allclose(pb0, [2.0, 0, 0], atol=1e-6)
+    assert not any(r.kind.value == "prior" and r.keys == [b.keys.pose("b", 0)] for r in b.core.records)
     b.close()
 
 
@@ -118,4 +119,14 @@ def test_wire_roundtrip_into_backend(cfg):
         raw = schema.encode(m)
         b.submit(schema.decode_with_encoding(raw, schema.encoding_of(type(m))), raw=raw)
     assert b.commit() is not None
+    b.close()
+
+
+def test_reused_seq_with_different_content_is_rejected(cfg):
+    b = Backend.create(cfg, None, workers=False)
+    b.submit(kf(0, 0))
+    assert b.submit(kf(0, 0)) is SubmitStatus.DUPLICATE  # an exact re-send is fine
+    with pytest.raises(InputRejected, match="already used by a different message"):
+        b.submit(kf(0, 3, x=3.0))
+    assert (("r1", 3) not in b.keyframes) and b.stats.rejected == 1
     b.close()

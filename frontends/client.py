@@ -1,0 +1,191 @@
+"""Client library every front-end uses to talk to a backend over Zenoh.
+
+```python
+with BackendClient(["tcp/127.0.0.1:7447"], robot="r1", source="tracker") as client:
+    client.send(client.stamp(Keyframe, id=0, T_world_cam=pose))
+    client.send(client.stamp(RelativePose, kind="odometry", from_id=0, to_id=1, T_from_to=T, covariance=cov))
+    client.wait_acked(timeout=10)
+```
+
+Every message gets ``source``, a ``seq`` (0, 1, 2, ...) and a stamp, and stays in the outbox until the
+backend's ``Ack`` covers it. When the backend's liveliness token reappears (a restart), or when a message has
+waited too long, the outbox is sent again; the backend de-duplicates on ``(source, seq)``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+
+import msgspec
+import zenoh
+
+from msn_backend import schema
+from msn_backend.schema import Ack, Event, PoseUpdate
+from msn_backend.wire import Keys, client_config, inbound_kind
+
+
+class BackendClient:
+    def __init__(
+        self,
+        connect: list[str],
+        robot: str,
+        source: str | None = None,
+        *,
+        prefix: str = "msn",
+        resend_after_s: float = 5.0,
+        on_pose_update: Callable[[PoseUpdate], None] | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        first_seq: int = 0,
+    ):
+        self.robot = robot
+        self.source = source or f"{robot}-frontend"
+        self.keys = Keys(prefix)
+        self.resend_after_s = resend_after_s
+        self.on_pose_update = on_pose_update
+        self.on_event = on_event
+        self._seq = first_seq
+        self._lock = threading.Lock()
+        self._outbox: OrderedDict[int, tuple[str, bytes, str, float]] = OrderedDict()
+        self._acked = first_seq - 1
+        self._acked_cv = threading.Condition(self._lock)
+        self.backend_online = threading.Event()
+        self.resends = 0
+        self._session = zenoh.open(client_config(connect))
+        self._token = self._session.liveliness().declare_token(self.keys.alive(robot, self.source))
+        self._subs = [
+            self._session.declare_subscriber(self.keys.out(robot, "ack"), self._on_ack),
+            self._session.declare_subscriber(self.keys.out(robot, "poses"), self._on_poses),
+            self._session.declare_subscriber(self.keys.out(robot, "events"), self._on_event),
+            self._session.liveliness().declare_subscriber(self.keys.backend_alive, self._on_backend, history=True),
+        ]
+        self._stop = threading.Event()
+        self._timer = threading.Thread(target=self._resend_loop, name="msn-client-resend", daemon=True)
+        self._timer.start()
+
+    # -- sending ------------------------------------------------------------------------------------------
+
+    def stamp(self, cls: type, **fields):
+        """A message of ``cls`` with this client's robot, source, next seq and the current time."""
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+        fields.setdefault("robot", self.robot)
+        fields.setdefault("stamp_ns", time.time_ns())
+        return cls(source=self.source, seq=seq, **fields)
+
+    def send(self, msg: msgspec.Struct) -> None:
+        """Validate, keep in the outbox, publish. Raises SchemaError on a message the backend would refuse."""
+        schema.validate(msg)
+        if msg.source != self.source:
+            raise ValueError(f"message source {msg.source!r} is not this client's {self.source!r}")
+        with self._lock:
+            self._seq = max(self._seq, msg.seq + 1)
+        key = self.keys.inbound(msg.robot, inbound_kind(msg))
+        entry = (key, schema.encode(msg), schema.encoding_of(type(msg)), time.monotonic())
+        with self._lock:
+            self._outbox[msg.seq] = entry
+        self._publish(entry)
+
+    def _publish(self, entry: tuple[str, bytes, str, float]) -> None:
+        key, data, encoding, _ = entry
+        self._session.put(
+            key, data, encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+    def resend(self) -> int:
+        """Publish everything still unacknowledged; returns how many."""
+        with self._lock:
+            pending = list(self._outbox.items())
+            now = time.monotonic()
+            for seq, (k, d, e, _) in pending:
+                self._outbox[seq] = (k, d, e, now)
+        for _, entry in pending:
+            self._publish(entry)
+        self.resends += len(pending)
+        return len(pending)
+
+    # -- acknowledgements ---------------------------------------------------------------------------------
+
+    @property
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._outbox)
+
+    @property
+    def acked(self) -> int:
+        return self._acked
+
+    def wait_acked(self, timeout: float | None = None, seq: int | None = None) -> bool:
+        """Block until the backend acknowledged everything sent (or up to ``seq``)."""
+        target = (self._seq - 1) if seq is None else seq
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._acked_cv:
+            while self._acked < target:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._acked_cv.wait(timeout=0.5 if left is None else min(left, 0.5))
+        return True
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ack = schema.decode(sample.payload.to_bytes(), Ack)
+        except schema.SchemaError:
+            return
+        if ack.source != self.source:
+            return
+        with self._acked_cv:
+            if ack.seq > self._acked:
+                self._acked = ack.seq
+                for seq in [s for s in self._outbox if s <= ack.seq]:
+                    del self._outbox[seq]
+                self._acked_cv.notify_all()
+
+    def _on_poses(self, sample: zenoh.Sample) -> None:
+        if self.on_pose_update is not None:
+            self.on_pose_update(schema.decode(sample.payload.to_bytes(), PoseUpdate))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        if self.on_event is not None:
+            self.on_event(schema.decode(sample.payload.to_bytes(), Event))
+
+    def _on_backend(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            was_online = self.backend_online.is_set()
+            self.backend_online.set()
+            if not was_online or self.pending:
+                threading.Thread(target=self.resend, daemon=True).start()  # not on Zenoh's callback thread
+        else:
+            self.backend_online.clear()
+
+    def _resend_loop(self) -> None:
+        while not self._stop.wait(min(1.0, self.resend_after_s)):
+            if not self.backend_online.is_set():
+                continue
+            now = time.monotonic()
+            with self._lock:
+                stale = any(now - t > self.resend_after_s for (_, _, _, t) in self._outbox.values())
+            if stale:
+                self.resend()
+
+    # -- lifecycle ----------------------------------------------------------------------------------------
+
+    def wait_backend(self, timeout: float = 10.0) -> bool:
+        return self.backend_online.wait(timeout)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._timer.join(timeout=2)
+        for s in self._subs:
+            s.undeclare()
+        self._token.undeclare()
+        self._session.close()
+
+    def __enter__(self) -> BackendClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,210 @@
+"""``msn-backend serve``: the graph node as a Zenoh service.
+
+One Zenoh router session. Inbound samples, queries and liveliness changes are buffered by Zenoh's own FIFO
+channels (in Rust, without the GIL), and one worker thread pulls them: decode + validate, then
+:class:`~msn_backend.backend.Backend` (journal, records, iSAM2), then publish poses, events and acks. So
+nothing waits on the GIL that GTSAM holds during an update, and the Backend is only ever touched by one
+thread. When samples pile up, the worker takes them as one batch and makes one iSAM2 update.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from factors.builders import msg_from_pose3
+from msn_backend import schema
+from msn_backend.backend import Backend, InputRejected
+from msn_backend.config import Config
+from msn_backend.schema import Ack, Event, EventKind, PoseUpdate, SchemaError
+from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
+
+log = logging.getLogger(__name__)
+
+MAX_BATCH = 256
+POLL_S = 0.0005
+CHANNEL = 100_000
+
+
+class GraphNode:
+    def __init__(
+        self, cfg: Config, backend: Backend, *, listen: list[str] | None = None, zenoh_file: str | Path | None = None
+    ):
+        self.cfg = cfg
+        self.backend = backend
+        self.keys = Keys(cfg.zenoh.prefix)
+        self.listen = listen
+        self.zenoh_file = zenoh_file
+        self.stop = threading.Event()
+        self._robot_of_source: dict[str, str] = {}
+        self._acked: dict[str, int] = {}
+        self._started = time.time()
+        self.backend.on_event = self._publish_event
+        self._session: zenoh.Session | None = None
+
+    # -- lifecycle ----------------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        zc = zenoh_config(self.cfg.zenoh, listen=self.listen, config_file=self.zenoh_file)
+        self._session = session = zenoh.open(zc)
+        try:
+            inbound = session.declare_subscriber(self.keys.inbound_all, zenoh.handlers.FifoChannel(CHANNEL))
+            queries_state = session.declare_queryable(self.keys.state, zenoh.handlers.FifoChannel(64))
+            queries_graph = session.declare_queryable(self.keys.graph, zenoh.handlers.FifoChannel(64))
+            alive = session.liveliness().declare_subscriber(
+                self.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
+            )
+            token = session.liveliness().declare_token(self.keys.backend_alive)
+            log.warning(
+                "msn-backend serving on %s (run dir %s)",
+                self.listen or self.cfg.zenoh.listen,
+                self.backend.session.path if self.backend.session else "-",
+            )
+            print(f"msn-backend ready: {json.dumps(self.state())}", flush=True)
+            while not self.stop.is_set():
+                busy = self._step(inbound, queries_state, queries_graph, alive)
+                if not busy:
+                    time.sleep(POLL_S)
+            # Finish what Zenoh has already delivered, then stop intake. Anything later is unacknowledged,
+            # so its front-end keeps it in its outbox and sends it to the next backend.
+            while self._step(inbound, queries_state, queries_graph, alive, samples_only=True):
+                pass
+            inbound.undeclare()
+            summary = self.backend.close()
+            self._publish_acks(force=True)
+            print(f"msn-backend stopped: {json.dumps(summary)}", flush=True)
+            token.undeclare()
+            return 0
+        finally:
+            session.close()
+
+    def request_stop(self, *_args) -> None:
+        self.stop.set()
+
+    # -- one round of work --------------------------------------------------------------------------------
+
+    def _step(self, inbound, queries_state, queries_graph, alive, samples_only: bool = False) -> bool:
+        samples = []
+        while len(samples) < MAX_BATCH:
+            s = inbound.try_recv()
+            if s is None:
+                break
+            samples.append(s)
+        for s in samples:
+            self._ingest(s)
+        if samples:
+            result = self.backend.commit()
+            if result is not None:
+                self._publish_poses(result.version, result.changed_keys)
+        self._publish_acks()
+        busy = bool(samples)
+        if samples_only:
+            return busy
+        while (q := queries_state.try_recv()) is not None:
+            q.reply(self.keys.state, json.dumps(self.state()), encoding=zenoh.Encoding("application/json"))
+            busy = True
+        while (q := queries_graph.try_recv()) is not None:
+            snap = msgspec.msgpack.encode(self.backend.snapshot())
+            q.reply(self.keys.graph, snap, encoding=zenoh.Encoding("application/msgpack;msn.Snapshot/1"))
+            busy = True
+        while (a := alive.try_recv()) is not None:
+            parsed = self.keys.parse(str(a.key_expr))
+            robot, source = (parsed[0], parsed[2]) if parsed else ("", str(a.key_expr))
+            online = a.kind == zenoh.SampleKind.PUT
+            self.backend.emit(
+                EventKind.FRONTEND_ONLINE if online else EventKind.FRONTEND_OFFLINE,
+                f"front-end {source} of {robot} {'connected' if online else 'disconnected'}",
+                robot=robot,
+                source=source,
+            )
+            busy = True
+        return busy
+
+    def _ingest(self, sample) -> None:
+        key = str(sample.key_expr)
+        parsed = self.keys.parse(key)
+        robot = parsed[0] if parsed else ""
+        try:
+            if parsed is None or parsed[1] != "in" or parsed[2] not in INBOUND_KINDS:
+                raise SchemaError("key", f"not an inbound key expression: {key}")
+            raw = sample.payload.to_bytes()
+            msg = schema.decode_with_encoding(raw, str(sample.encoding), max_bytes=self.cfg.storage.max_message_bytes)
+            expected = INBOUND_KINDS[parsed[2]]
+            if type(msg).__name__ not in (expected,) and not (
+                parsed[2] == "loop" and type(msg).__name__ in ("RelativePose", "LoopCandidate")
+            ):
+                raise SchemaError("type", f"{type(msg).__name__} does not belong on {key}", type(msg).__name__)
+            if msg.robot != robot:
+                raise SchemaError("robot", f"message robot {msg.robot!r} differs from key robot {robot!r}")
+        except SchemaError as exc:
+            self.backend.stats.rejected += 1
+            self.backend.emit(EventKind.INPUT_REJECTED, f"{key}: {exc}", robot=robot, field=exc.field)
+            return
+        self._robot_of_source.setdefault(msg.source, msg.robot)
+        with contextlib.suppress(InputRejected):  # the backend has emitted the event with the reason
+            self.backend.submit(msg, raw=raw)
+
+    # -- outputs ------------------------------------------------------------------------------------------
+
+    def _put(self, key: str, msg: msgspec.Struct) -> None:
+        if self._session is not None:
+            self._session.put(key, schema.encode(msg), encoding=zenoh.Encoding(schema.encoding_of(type(msg))))
+
+    def _publish_event(self, ev: Event) -> None:
+        if ev.kind is EventKind.INPUT_REJECTED or ev.kind is EventKind.RECOVERY:
+            log.warning("%s: %s", ev.kind.value, ev.message)
+        self._put(self.keys.out(ev.robot or "backend", "events"), ev)
+
+    def _publish_poses(self, version: int, changed_keys: list[int]) -> None:
+        by_robot: dict[str, tuple[list[int], list[schema.Pose]]] = {}
+        keys = self.backend.keys
+        for k in changed_keys:
+            kind, robot, index = keys.decode(k)
+            if kind != "x":
+                continue
+            ids, poses = by_robot.setdefault(robot, ([], []))
+            ids.append(index)
+            poses.append(msg_from_pose3(self.backend.core.pose(k)))
+        for robot, (ids, poses) in by_robot.items():
+            self._put(
+                self.keys.out(robot, "poses"), PoseUpdate(graph_version=version, robot=robot, ids=ids, poses=poses)
+            )
+
+    def _publish_acks(self, force: bool = False) -> None:
+        for source, robot in self._robot_of_source.items():
+            seq = self.backend.acked(source)
+            if seq >= 0 and (force or seq > self._acked.get(source, -1)):
+                self._acked[source] = seq
+                self._put(self.keys.out(robot, "ack"), Ack(source=source, seq=seq))
+
+    def state(self) -> dict:
+        s = self.backend.summary()
+        s.update(
+            uptime_s=time.time() - self._started,
+            acked=dict(self._acked),
+            run_dir=str(self.backend.session.path) if self.backend.session else None,
+        )
+        return s
+
+
+def serve(
+    cfg: Config,
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    listen: list[str] | None = None,
+    zenoh_file: str | Path | None = None,
+) -> int:
+    backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
+    node = GraphNode(cfg, backend, listen=listen, zenoh_file=zenoh_file)
+    signal.signal(signal.SIGINT, node.request_stop)
+    signal.signal(signal.SIGTERM, node.request_stop)
+    return node.run()

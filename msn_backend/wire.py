@@ -1,0 +1,95 @@
+"""Key expressions (DESIGN 3.1) and Zenoh session configuration, shared by the backend and the front-ends.
+
+Every session this project opens goes through :func:`zenoh_config`: multicast and gossip scouting are off
+unless a config file explicitly turns them on, and endpoints come from the config (loopback by default).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from msn_backend.config import ZenohConfig
+
+INBOUND_KINDS = {"keyframe": "Keyframe", "odometry": "RelativePose", "loop": None, "prior": "PosePrior"}
+"""Inbound key suffix -> message type (``loop`` carries RelativePose or LoopCandidate, told by encoding)."""
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = "msn"
+
+    def inbound(self, robot: str, kind: str) -> str:
+        return f"{self.prefix}/{robot}/in/{kind}"
+
+    @property
+    def inbound_all(self) -> str:
+        return f"{self.prefix}/*/in/*"
+
+    def out(self, robot: str, kind: str) -> str:
+        return f"{self.prefix}/{robot}/out/{kind}"
+
+    def alive(self, robot: str, source: str) -> str:
+        return f"{self.prefix}/{robot}/alive/{source}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/*/alive/*"
+
+    @property
+    def backend_alive(self) -> str:
+        return f"{self.prefix}/backend/alive"
+
+    @property
+    def state(self) -> str:
+        return f"{self.prefix}/backend/state"
+
+    @property
+    def graph(self) -> str:
+        return f"{self.prefix}/backend/graph"
+
+    def parse(self, key: str) -> tuple[str, str, str] | None:
+        """``prefix/<robot>/<in|out|alive>/<kind>`` -> (robot, direction, kind), or None."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[0] != self.prefix:
+            return None
+        return parts[1], parts[2], parts[3]
+
+
+def inbound_kind(msg) -> str:
+    """The ``in/<kind>`` a message travels on."""
+    name = type(msg).__name__
+    if name == "RelativePose":
+        return "odometry" if msg.kind == "odometry" else "loop"
+    return {"Keyframe": "keyframe", "LoopCandidate": "loop", "PosePrior": "prior"}[name]
+
+
+def zenoh_config(
+    zc: ZenohConfig,
+    *,
+    mode: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A Zenoh config from our typed section (or a JSON5 file), loopback-safe by default."""
+    cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if not config_file:
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+        cfg.insert_json5("scouting/gossip/enabled", json.dumps(zc.gossip_scouting))
+    cfg.insert_json5("mode", json.dumps(mode or zc.mode))
+    lst = zc.listen if listen is None else listen
+    con = zc.connect if connect is None else connect
+    if lst or not config_file:
+        cfg.insert_json5("listen/endpoints", json.dumps(lst))
+    if con or not config_file:
+        cfg.insert_json5("connect/endpoints", json.dumps(con))
+    return cfg
+
+
+def client_config(connect: list[str]) -> zenoh.Config:
+    """A client session that connects to the given routers and never scouts."""
+    return zenoh_config(ZenohConfig(mode="client", listen=[], connect=list(connect)))

@@ -1,0 +1,334 @@
+"""The backend as a real process over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import gtsam
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+
+from frontends.client import BackendClient
+from frontends.posegraph import read_pose_graph, stream
+from msn_backend import schema
+from msn_backend.config import Initialization, ZenohConfig, config_from_dict
+from msn_backend.graph.refine import arrays_to_values, refine
+from msn_backend.inspect import load_session_graph, summarize
+from msn_backend.schema import Event, EventKind, Keyframe, Pose, PoseUpdate, RelativeKind, RelativePose
+from msn_backend.wire import client_config, zenoh_config
+from tests.conftest import REPO, data_file
+
+pytestmark = pytest.mark.timeout(300)
+COV = np.diag([1e-2] * 3 + [1e-1] * 3).ravel().tolist()
+
+
+def query_json(endpoint: str, key: str = "msn/backend/state") -> dict:
+    s = zenoh.open(client_config([endpoint]))
+    try:
+        for reply in s.get(key, timeout=10.0):
+            return json.loads(reply.ok.payload.to_string())
+    finally:
+        s.close()
+    raise AssertionError(f"no reply on {key}")
+
+
+def graph_batches(rel: str, robot="robot", source=None):
+    return list(stream(read_pose_graph(data_file(rel)), robot=robot, source=source or f"graph-{robot}"))
+
+
+def send_all(client, batches):
+    for batch in batches:
+        for m in batch:
+            client.send(m)
+
+
+def test_stream_end_to_end(backend_process, tmp_path):
+    backend = backend_process()
+    batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    updates: list[PoseUpdate] = []
+    with BackendClient([backend.endpoint], robot="robot", source="graph-robot", on_pose_update=updates.append) as c:
+        assert c.wait_backend(10)
+        send_all(c, batches)
+        assert c.wait_acked(timeout=60)
+        assert c.pending == 0
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(124 in u.ids for u in updates):
+            time.sleep(0.05)
+    assert any(124 in u.ids for u in updates)
+    state = query_json(backend.endpoint)
+    assert state["poses"] == 125 and state["factors"] == 298 and state["messages"] == 422
+    s = zenoh.open(client_config([backend.endpoint]))
+    graph = [r for r in s.get("msn/backend/graph", timeout=10.0)]
+    s.close()
+    snap = msgspec.msgpack.decode(graph[0].ok.payload.to_bytes())
+    assert len(snap["records"]) == 298
+    backend.signal(signal.SIGTERM)
+    assert backend.wait() == 0
+    assert "msn-backend stopped" in backend.output()
+    report = summarize(backend.run_dir)
+    assert report["factors"] == 298 and report["poses"] == 125 and report["read_from"] == "snapshot"
+    out = subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", "inspect", str(backend.run_dir), "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    cli = json.loads(out.stdout.strip().splitlines()[-1])
+    assert cli["factors_by_kind"] == {"prior": 1, "odometry": 124, "loop": 173}
+    assert cli["error"] == pytest.approx(report["error"])
+
+
+def test_existing_run_dir_needs_resume(backend_process, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "something").write_text("x")
+    with pytest.raises(RuntimeError, match="not empty"):
+        backend_process(run)
+
+
+def test_bad_input_over_the_wire(backend_process):
+    backend = backend_process()
+    events: list[Event] = []
+    ident = Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
+    with BackendClient([backend.endpoint], robot="r1", source="fe", on_event=events.append) as c:
+        assert c.wait_backend(10)
+        raw = zenoh.open(client_config([backend.endpoint]))
+        enc = zenoh.Encoding(schema.encoding_of("RelativePose"))
+        good0 = c.stamp(Keyframe, id=0, T_world_cam=ident)
+        c.send(good0)
+        c.wait_acked(timeout=20)
+        raw.put("msn/r1/in/odometry", b"\x93\xff\x00garbage", encoding=enc)  # random bytes
+        odo = RelativePose(
+            source="raw",
+            seq=0,
+            stamp_ns=1,
+            robot="r1",
+            kind=RelativeKind.ODOMETRY,
+            from_id=0,
+            to_id=1,
+            T_from_to=ident,
+            covariance=COV,
+        )
+        raw.put("msn/r1/in/odometry", schema.encode(odo)[:-7], encoding=enc)  # truncated
+        raw.put(
+            "msn/r1/in/odometry", schema.encode(odo), encoding=zenoh.Encoding("application/msgpack;msn.RelativePose/7")
+        )  # wrong schema version
+        nan = msgspec.structs.replace(odo, seq=1, T_from_to=Pose(t=[float("nan"), 0.0, 0.0], q=[0.0, 0, 0, 1.0]))
+        raw.put("msn/r1/in/odometry", schema.encode(nan), encoding=enc)  # invalid value
+        unknown = msgspec.structs.replace(odo, seq=2, to_id=99)
+        raw.put("msn/r1/in/odometry", schema.encode(unknown), encoding=enc)  # unknown keyframe id
+        good1 = c.stamp(Keyframe, id=1, T_world_cam=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0, 0, 1.0]))
+        c.send(good1)
+        c.send(
+            c.stamp(
+                RelativePose,
+                kind=RelativeKind.ODOMETRY,
+                from_id=0,
+                to_id=1,
+                T_from_to=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0, 0, 1.0]),
+                covariance=COV,
+            )
+        )
+        assert c.wait_acked(timeout=20), (c.acked, [e.message for e in events])
+        reuse = msgspec.structs.replace(good1, id=5)  # same (source, seq) as good1, different content
+        raw.put("msn/r1/in/keyframe", schema.encode(reuse), encoding=zenoh.Encoding(schema.encoding_of("Keyframe")))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and sum(e.kind is EventKind.INPUT_REJECTED for e in events) < 6:
+            time.sleep(0.05)
+        raw.close()
+    reasons = [e.message for e in events if e.kind is EventKind.INPUT_REJECTED]
+    assert len(reasons) == 6, reasons
+    for needle in ["MessagePack", "major version 7", "finite", "unknown keyframe r1/99", "different message"]:
+        assert any(needle in r for r in reasons), (needle, reasons)
+    state = query_json(backend.endpoint)
+    assert state["poses"] == 2 and state["factors_by_kind"] == {"prior": 1, "odometry": 1}
+    assert state["rejected"] == 6
+
+
+def uninterrupted_records(batches, cfg):
+    from msn_backend.backend import Backend
+
+    b = Backend.create(cfg, None, workers=False)
+    for batch in batches:
+        for m in batch:
+            b.submit(m)
+        b.commit()
+    return b.core.records
+
+
+def optimum(records, keys, poses):
+    values = arrays_to_values(keys, poses)
+    out = refine(records, values, Initialization.ESTIMATE, 200, 1e-12)
+    return gtsam.utilities.extractPose3(out.values)
+
+
+def test_sigkill_at_random_points_then_resume(backend_process, tmp_path):
+    rel = "posegraphs/smallGrid3D/smallGrid3D.g2o"
+    batches = graph_batches(rel)
+    n_msgs = sum(len(b) for b in batches)
+    rng = random.Random(11)
+    kill_after = sorted(rng.sample(range(20, len(batches) - 5), 3))
+    run = tmp_path / "run"
+    backend = backend_process(run)
+    with BackendClient([backend.endpoint], robot="robot", source="graph-robot", resend_after_s=1.0) as c:
+        assert c.wait_backend(10)
+        for n, batch in enumerate(batches):
+            for m in batch:
+                c.send(m)
+            if n in kill_after:
+                c.wait_acked(timeout=30, seq=batch[0].seq)  # some acknowledged, the rest in flight
+                backend.signal(signal.SIGKILL)
+                backend.wait()
+                backend = backend_process(run, port=backend.port, resume=True)
+        assert c.wait_acked(timeout=60)
+    backend.signal(signal.SIGTERM)
+    assert backend.wait() == 0
+    snap, _, _ = load_session_graph(run)
+    origins = [(r.origin.source, r.origin.seq) for r in snap.records]
+    assert len(origins) == len(set(origins)) == 298  # every factor exactly once
+    assert snap.graph_version > 0
+    ref = uninterrupted_records(batches, config_from_dict({}))
+
+    # Re-sent messages may arrive in another order, so record ids can differ; the factors may not.
+    def content(records):
+        return {r.origin: msgspec.structs.replace(r, id=0) for r in records}
+
+    assert content(snap.records) == content(ref)
+    est = np.frombuffer(snap.poses).reshape(-1, 7)
+    a = optimum(snap.records, snap.keys, est)
+    b = optimum(ref, snap.keys, est)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert n_msgs == 422
+
+
+def test_killed_frontend_is_seen_through_liveliness(backend_process):
+    backend = backend_process()
+    events: list[Event] = []
+    code = (
+        "import time; from frontends.client import BackendClient\n"
+        f"c = BackendClient(['{backend.endpoint}'], robot='r9', source='doomed')\n"
+        "print('up', flush=True); time.sleep(60)\n"
+    )
+    watcher = zenoh.open(client_config([backend.endpoint]))
+    sub = watcher.declare_subscriber(
+        "msn/r9/out/events", lambda s: events.append(schema.decode(s.payload.to_bytes(), Event))
+    )
+    fe = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert fe.stdout.readline().strip() == "up"
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and not any(e.kind is EventKind.FRONTEND_ONLINE for e in events):
+            time.sleep(0.05)
+        fe.kill()
+        fe.wait(timeout=10)
+        while time.monotonic() < deadline + 15 and not any(e.kind is EventKind.FRONTEND_OFFLINE for e in events):
+            time.sleep(0.05)
+    finally:
+        if fe.poll() is None:
+            fe.kill()
+        sub.undeclare()
+        watcher.close()
+    kinds = [e.kind for e in events]
+    assert EventKind.FRONTEND_ONLINE in kinds and EventKind.FRONTEND_OFFLINE in kinds
+    assert all(e.source == "doomed" for e in events)
+
+
+def robot_stream(client, robot, x0):
+    ident_q = [0.0, 0.0, 0.0, 1.0]
+    for i in range(4):
+        client.send(client.stamp(Keyframe, id=i, T_world_cam=Pose(t=[x0 + i, 0.0, 0.0], q=ident_q)))
+        if i:
+            client.send(
+                client.stamp(
+                    RelativePose,
+                    kind=RelativeKind.ODOMETRY,
+                    from_id=i - 1,
+                    to_id=i,
+                    T_from_to=Pose(t=[1.0, 0.0, 0.0], q=ident_q),
+                    covariance=COV,
+                )
+            )
+
+
+def test_two_robots_one_graph(backend_process, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("graph:\n  loop_kernel: none\n")
+    backend = backend_process(config=cfg)
+    with (
+        BackendClient([backend.endpoint], robot="a", source="fa") as ca,
+        BackendClient([backend.endpoint], robot="b", source="fb") as cb,
+    ):
+        assert ca.wait_backend(10) and cb.wait_backend(10)
+        threads = [
+            threading.Thread(target=robot_stream, args=(ca, "a", 0.0)),
+            threading.Thread(target=robot_stream, args=(cb, "b", 3.4)),
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert ca.wait_acked(timeout=30) and cb.wait_acked(timeout=30)
+        # b/0 sits one metre after a/3: the inter-robot loop pulls b's trajectory (guessed 0.4 m off) onto a's.
+        cb.send(
+            cb.stamp(
+                RelativePose,
+                kind=RelativeKind.LOOP,
+                from_robot="a",
+                from_id=3,
+                to_id=0,
+                T_from_to=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0, 0, 1.0]),
+                covariance=COV,
+            )
+        )
+        assert cb.wait_acked(timeout=30)
+    backend.signal(signal.SIGTERM)
+    assert backend.wait() == 0
+    snap, _, _ = load_session_graph(backend.run_dir)
+    assert snap.robots == ["a", "b"] or snap.robots == ["b", "a"]
+    from factors.keys import KeyScheme
+
+    keys = KeyScheme(snap.robots)
+    est = dict(zip(snap.keys, np.frombuffer(snap.poses).reshape(-1, 7), strict=True))
+    np.testing.assert_allclose(est[keys.pose("b", 0)][:3], [4.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(est[keys.pose("b", 3)][:3], [7.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_two_routers_with_a_client_on_each(backend_process):
+    """Front-end -> its own router -> the backend's router; an observer on the backend's router sees poses."""
+    from tests.conftest import free_port
+
+    backend = backend_process()
+    port2 = free_port()
+    router2 = zenoh.open(
+        zenoh_config(ZenohConfig(mode="router", listen=[f"tcp/127.0.0.1:{port2}"], connect=[backend.endpoint]))
+    )
+    seen: list[PoseUpdate] = []
+    observer = zenoh.open(client_config([backend.endpoint]))
+    sub = observer.declare_subscriber(
+        "msn/far/out/poses", lambda s: seen.append(schema.decode(s.payload.to_bytes(), PoseUpdate))
+    )
+    try:
+        with BackendClient([f"tcp/127.0.0.1:{port2}"], robot="far", source="far-fe") as c:
+            assert c.wait_backend(15)
+            robot_stream(c, "far", 0.0)
+            assert c.wait_acked(timeout=30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(3 in u.ids for u in seen):
+            time.sleep(0.05)
+        assert any(3 in u.ids for u in seen)
+    finally:
+        sub.undeclare()
+        observer.close()
+        router2.close()
+    state = query_json(backend.endpoint)
+    assert state["poses"] == 4
