@@ -30,58 +30,47 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def cmd_graph(args: argparse.Namespace) -> int:
     """Stream a pose-graph file to a running backend as a robot would, then wait for the last ack."""
-    import time
+    from frontends.graph_stream import BackendUnavailable, stream_to_backend
 
+    update, bar = progress_bar("poses")
+    try:
+        with bar:
+            summary = stream_to_backend(
+                args.path,
+                args.connect,
+                robot=args.robot,
+                source=args.source,
+                rate_hz=args.rate,
+                timeout_s=args.timeout,
+                progress=update,
+            )
+    except BackendUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary))
+    return 0 if summary["all_acked"] else 1
+
+
+def progress_bar(label: str):
+    """A rich progress bar on stderr: (update(done, total), context manager)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from frontends.client import BackendClient
-    from frontends.posegraph import stream
-
-    graph = read_pose_graph(args.path)
-    source = args.source or f"graph-{args.robot}"
-    batches = list(stream(graph, robot=args.robot, source=source))
-    n_msgs = sum(len(b) for b in batches)
-    period = 1.0 / args.rate if args.rate else 0.0
     bar = Progress(
-        TextColumn("poses"),
+        TextColumn(label),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         console=Console(stderr=True),
         transient=True,
     )
-    with BackendClient(args.connect, robot=args.robot, source=source) as client:
-        if not client.wait_backend(timeout=args.timeout):
-            print(f"error: no backend answered at {args.connect} within {args.timeout} s", file=sys.stderr)
-            return 1
-        t0 = time.perf_counter()
-        with bar:
-            task = bar.add_task("poses", total=len(batches))
-            for n, batch in enumerate(batches):
-                for msg in batch:
-                    client.send(msg)
-                bar.update(task, completed=n + 1)
-                if period:
-                    time.sleep(max(0.0, t0 + (n + 1) * period - time.perf_counter()))
-        sent_s = time.perf_counter() - t0
-        ok = client.wait_acked(timeout=args.timeout)
-        total_s = time.perf_counter() - t0
-        summary = {
-            "path": str(graph.path),
-            "robot": args.robot,
-            "source": source,
-            "poses": len(batches),
-            "messages": n_msgs,
-            "acked_seq": client.acked,
-            "all_acked": ok,
-            "resent": client.resends,
-            "send_s": sent_s,
-            "total_s": total_s,
-            "msgs_per_s": n_msgs / total_s if total_s > 0 else 0.0,
-        }
-    print(json.dumps(summary))
-    return 0 if ok else 1
+    task = bar.add_task(label, total=None)
+
+    def update(done: int, total: int) -> None:
+        if done % 25 == 0 or done == total:
+            bar.update(task, completed=done, total=total)
+
+    return update, bar
 
 
 def build_parser() -> argparse.ArgumentParser:

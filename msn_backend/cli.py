@@ -8,63 +8,30 @@ import logging
 import sys
 from pathlib import Path
 
+from frontends.cli import progress_bar
 from msn_backend.config import ConfigError, load_config
 
 log = logging.getLogger("msn_backend")
 
 
-def _progress(label: str):
-    """A rich progress bar on stderr; returns (callback, context manager)."""
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    bar = Progress(
-        TextColumn(label),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    )
-    task = bar.add_task(label, total=None)
-
-    def update(done: int, total: int) -> None:
-        if done % 25 == 0 or done == total:
-            bar.update(task, completed=done, total=total)
-
-    return update, bar
-
-
-def demo_dataset(data_dir: Path) -> Path:
-    """sphere2500 from ../shared/data when present, else the copy GTSAM's Python package ships."""
-    local = data_dir / "posegraphs" / "sphere2500" / "sphere2500.g2o"
-    if local.is_file():
-        return local
-    import gtsam
-
-    return Path(gtsam.findExampleDataFile("sphere2500.txt"))
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
-    from msn_backend.bench import pgo
+    from msn_backend.demo import demo_dataset, run_demo
 
     cfg = load_config(args.config)
     path = Path(args.dataset) if args.dataset else demo_dataset(Path(args.data))
-    print(f"streaming {path} through the graph core (one iSAM2 update per new pose) ...", file=sys.stderr)
-    update, bar = _progress("poses")
-    with bar:
-        result = pgo.run(path, cfg, run_dir=args.run_dir, progress=update, baseline=False)
+    r = run_demo(path, Path(args.run_dir), cfg, args.config, args.overwrite)
+    s, b, sent = r["session"], r["backend"], r["sent"]
     print(
-        f"\n{result['dataset']}: {result['poses']} poses, {result['factors']} factors\n"
-        f"  final error        {result['final_error']:.6g}   (after the final batch refinement)\n"
-        f"  batch optimum      {result['batch_error']:.6g}   (best of LM from odometry / chordal init: "
-        f"{result['batch_init']})\n"
-        f"  error ratio        {result['error_ratio']:.6f}\n"
-        f"  update latency     p50 {result['p50_update_ms']:.2f} ms, p99 {result['p99_update_ms']:.2f} ms, "
-        f"max {result['max_update_ms']:.2f} ms\n"
-        f"  refinements        {result['refinements']} applied of {result['refinements_started']} run\n"
-        f"  total              {result['total_s']:.2f} s\n"
-        f"  session directory  {args.run_dir}"
+        f"\n{Path(r['dataset']).name}: {s['poses']} poses, {s['factors']} factors {s['factors_by_kind']}\n"
+        f"  streamed           {sent['messages']} messages over Zenoh in {sent['total_s']:.1f} s "
+        f"({sent['msgs_per_s']:.0f} msg/s), all acknowledged: {sent['all_acked']}\n"
+        f"  final error        {s['error']:.6g}   (after the final batch refinement)\n"
+        f"  batch optimum      {r['batch_error']:.6g}   (LM on the same graph, best start: {r['batch_init']})\n"
+        f"  error ratio        {s['error'] / r['batch_error']:.6f}\n"
+        f"  update latency     p50 {b.get('p50_update_ms', 0):.2f} ms, p99 {b.get('p99_update_ms', 0):.2f} ms "
+        f"over {b.get('updates', 0)} updates\n"
+        f"  refinements        {b.get('refinements_applied', 0)} applied of {b.get('refinements_started', 0)} run\n"
+        f"  session directory  {args.run_dir}  (msn-backend inspect {args.run_dir})"
     )
     return 0
 
@@ -74,7 +41,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "pgo":
         from msn_backend.bench import pgo
 
-        update, bar = _progress(Path(args.path).name)
+        update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update)
     else:  # argparse restricts choices
@@ -123,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="stream sphere2500 through the graph core and summarize")
+    d = sub.add_parser("demo", help="start the backend, stream sphere2500 into it over Zenoh, summarize")
     d.add_argument("--data", default="../shared/data", help="shared data folder (default ../shared/data)")
     d.add_argument("--dataset", help="pose-graph file to use instead of sphere2500")
     d.add_argument("--config", help="config preset (default configs/default.yaml)")

@@ -80,7 +80,8 @@ def zenoh_config(
     if not config_file:
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
         cfg.insert_json5("scouting/gossip/enabled", json.dumps(zc.gossip_scouting))
-    cfg.insert_json5("mode", json.dumps(mode or zc.mode))
+    if mode or not config_file:  # a config file keeps its own mode unless told otherwise
+        cfg.insert_json5("mode", json.dumps(mode or zc.mode))
     lst = zc.listen if listen is None else listen
     con = zc.connect if connect is None else connect
     if lst or not config_file:

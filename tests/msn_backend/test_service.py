@@ -305,7 +305,7 @@ def test_two_robots_one_graph(backend_process, tmp_path):
 
 def test_two_routers_with_a_client_on_each(backend_process):
     """Front-end -> its own router -> the backend's router; an observer on the backend's router sees poses."""
-    from tests.conftest import free_port
+    from msn_backend.launch import free_port
 
     backend = backend_process()
     port2 = free_port()

@@ -1,0 +1,59 @@
+"""Stream a pose-graph file to a running backend over Zenoh, as a robot would (``msn-frontend graph``)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from frontends.client import BackendClient
+from frontends.posegraph import read_pose_graph, stream
+
+
+class BackendUnavailable(RuntimeError):
+    pass
+
+
+def stream_to_backend(
+    path: str | Path,
+    connect: list[str],
+    *,
+    robot: str = "robot",
+    source: str | None = None,
+    rate_hz: float = 0.0,
+    timeout_s: float = 120.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Send every pose with its odometry and loops; wait until the backend acknowledged all of it."""
+    graph = read_pose_graph(path)
+    source = source or f"graph-{robot}"
+    batches = list(stream(graph, robot=robot, source=source))
+    n_msgs = sum(len(b) for b in batches)
+    period = 1.0 / rate_hz if rate_hz > 0 else 0.0
+    with BackendClient(connect, robot=robot, source=source) as client:
+        if not client.wait_backend(timeout=timeout_s):
+            raise BackendUnavailable(f"no backend answered at {connect} within {timeout_s} s")
+        t0 = time.perf_counter()
+        for n, batch in enumerate(batches):
+            for msg in batch:
+                client.send(msg)
+            if progress is not None:
+                progress(n + 1, len(batches))
+            if period:
+                time.sleep(max(0.0, t0 + (n + 1) * period - time.perf_counter()))
+        sent_s = time.perf_counter() - t0
+        ok = client.wait_acked(timeout=timeout_s)
+        total_s = time.perf_counter() - t0
+        return {
+            "path": str(graph.path),
+            "robot": robot,
+            "source": source,
+            "poses": len(batches),
+            "messages": n_msgs,
+            "acked_seq": client.acked,
+            "all_acked": ok,
+            "resent": client.resends,
+            "send_s": sent_s,
+            "total_s": total_s,
+            "msgs_per_s": n_msgs / total_s if total_s > 0 else 0.0,
+        }
