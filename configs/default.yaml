@@ -25,8 +25,8 @@ graph:
   loop_kernel_param: 1.345
   # Sigma of the damping prior added near a key after an indeterminant system.
   damping_sigma: 1000.0
-  # A key counts as changed when its pose moved more than this.
-  change_tolerance: 1.0e-09
+  # A key counts as changed (and is published) when it moved more than this.
+  change_tolerance: 1.0e-06
   # Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.
   planar_lift_sigma: 0.0001
 # Local-to-global batch refinement.

@@ -37,6 +37,39 @@ def array_from_pose3(T: gtsam.Pose3) -> np.ndarray:
     return np.array(p.t + p.q)
 
 
+def quaternions_xyzw(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices -> (N, 4) unit quaternions [qx, qy, qz, qw] with qw >= 0 (Shepperd)."""
+    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    t = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=1)
+    k = np.argmax(t, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(t[np.arange(len(R)), k], 1e-300))
+    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
+    s01, s02, s12 = R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1]
+    cases = [  # (x, y, z, w) for each choice of the largest diagonal term
+        (d21 / s, d02 / s, d10 / s, s / 4),
+        (s / 4, s01 / s, s02 / s, d21 / s),
+        (s01 / s, s / 4, s12 / s, d02 / s),
+        (s02 / s, s12 / s, s / 4, d10 / s),
+    ]
+    q = np.empty((len(R), 4))
+    for case, comps in enumerate(cases):
+        rows = k == case
+        q[rows] = np.stack(comps, axis=1)[rows]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    return q
+
+
+def pose_rows(values: gtsam.Values) -> tuple[list[int], np.ndarray]:
+    """Keys and (N, 7) [x y z qx qy qz qw] rows of every Pose3 in ``values``, in key order (vectorized)."""
+    keys = [int(k) for k in values.keys()]
+    if not keys:
+        return keys, np.zeros((0, 7))
+    m = np.asarray(gtsam.utilities.extractPose3(values))
+    return keys, np.hstack([m[:, 9:12], quaternions_xyzw(m[:, :9].reshape(-1, 3, 3))])
+
+
 # -- noise -----------------------------------------------------------------------------------------------
 
 

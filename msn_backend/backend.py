@@ -21,8 +21,8 @@ import gtsam
 import numpy as np
 
 from factors.builders import (
-    array_from_pose3,
     pose3_from_msg,
+    pose_rows,
     prior_record,
     record_from_prior,
     record_from_relative,
@@ -517,7 +517,7 @@ class Backend:
         """Refined poses, plus the current estimate for keys that entered the graph while it ran."""
         merged = gtsam.Values(refined)
         current = self.core.estimate()
-        for k in current.keys():  # noqa: SIM118 (gtsam.Values)
+        for k in current.keys():
             if not merged.exists(k):
                 merged.insert(k, current.atPose3(k))
         return merged
@@ -543,9 +543,7 @@ class Backend:
             self.on_event(ev)
 
     def snapshot(self) -> Snapshot:
-        est = self.core.estimate()
-        keys = list(est.keys())
-        poses = np.array([array_from_pose3(est.atPose3(k)) for k in keys]).reshape(-1, 7)
+        keys, poses = pose_rows(self.core.estimate())
         return Snapshot(
             graph_version=self.core.version,
             journal_entries=self._journal_entries,
@@ -562,13 +560,15 @@ class Backend:
 
     def trajectories(self) -> dict[str, tuple[list[int], np.ndarray]]:
         """Per robot, keyframe stamps and [x y z qx qy qz qw] rows, ordered by stamp."""
-        out: dict[str, tuple[list[int], list[np.ndarray]]] = {}
+        keys, rows = pose_rows(self.core.estimate())
+        row_of = dict(zip(keys, range(len(keys)), strict=True))
+        out: dict[str, tuple[list[int], list[int]]] = {}
         for kf in sorted(self.keyframes.values(), key=lambda k: (k.robot, k.stamp_ns, k.id)):
-            if self.core.has_key(kf.key):
-                stamps, rows = out.setdefault(kf.robot, ([], []))
+            if kf.key in row_of:
+                stamps, picks = out.setdefault(kf.robot, ([], []))
                 stamps.append(kf.stamp_ns)
-                rows.append(array_from_pose3(self.core.pose(kf.key)))
-        return {r: (s, np.array(rows).reshape(-1, 7)) for r, (s, rows) in out.items()}
+                picks.append(row_of[kf.key])
+        return {r: (s, rows[picks].reshape(-1, 7)) for r, (s, picks) in out.items()}
 
     def write_trajectories(self) -> None:
         for robot, (stamps, rows) in self.trajectories().items():

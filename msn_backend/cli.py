@@ -44,8 +44,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update)
-    else:  # argparse restricts choices
-        raise AssertionError(args.what)
+    else:
+        from msn_backend.bench import transport
+
+        result = transport.run(args.path, cfg)
     if args.json:
         print(json.dumps(result))
     else:
@@ -112,7 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_inspect)
 
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
-    b.add_argument("what", choices=["pgo"], help="pgo: pose-graph streaming vs bare iSAM2 and batch LM")
+    b.add_argument(
+        "what",
+        choices=["pgo", "transport"],
+        help="pgo: in-process vs bare iSAM2 and batch LM; transport: the same over Zenoh",
+    )
     b.add_argument("path", help="pose-graph file (g2o or TORO)")
     b.add_argument("--config", help="config preset (default configs/default.yaml)")
     b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")

@@ -74,7 +74,7 @@ class GraphConfig:
     loop_kernel: RobustKernelKind = doc(RobustKernelKind.HUBER, "Robust kernel on loop-closure factors.")
     loop_kernel_param: float = doc(1.345, "Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.")
     damping_sigma: float = doc(1e3, "Sigma of the damping prior added near a key after an indeterminant system.")
-    change_tolerance: float = doc(1e-9, "A key counts as changed when its pose moved more than this.")
+    change_tolerance: float = doc(1e-6, "A key counts as changed (and is published) when it moved more than this.")
     planar_lift_sigma: float = doc(1e-4, "Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.")
 
 

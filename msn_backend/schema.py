@@ -162,8 +162,12 @@ class PoseUpdate(msgspec.Struct, frozen=True, kw_only=True):
     graph_version: int
     robot: str
     ids: list[int]
-    poses: list[Pose]
-    """``T_world_cam`` of each id, in the backend's world frame."""
+    poses: Array
+    """(N, 7) float64 ``T_world_cam`` rows [x y z qx qy qz qw] of each id, in the backend's world frame
+    (one array instead of N structs: a loop closure can move every pose of a long trajectory)."""
+
+    def pose_of(self) -> dict[int, np.ndarray]:
+        return dict(zip(self.ids, self.poses.to_numpy(), strict=True))
 
 
 class SubmapAnchors(msgspec.Struct, frozen=True, kw_only=True):
@@ -377,10 +381,12 @@ def validate(msg: Any) -> None:
         validate_pose(msg.T_world_cam, "T_world_cam", name)
         validate_covariance(msg.covariance, "covariance", name)
     elif isinstance(msg, PoseUpdate):
-        if len(msg.ids) != len(msg.poses):
-            raise SchemaError("poses", f"{len(msg.poses)} poses for {len(msg.ids)} ids", name)
-        for i, p in enumerate(msg.poses):
-            validate_pose(p, f"poses[{i}]", name)
+        validate_array(msg.poses, "poses", name, ndim=2, cols=7)
+        if msg.poses.shape[0] != len(msg.ids):
+            raise SchemaError("poses", f"{msg.poses.shape[0]} poses for {len(msg.ids)} ids", name)
+        norms = np.linalg.norm(msg.poses.to_numpy()[:, 3:], axis=1)
+        if norms.size and np.abs(norms - 1.0).max() > QUATERNION_NORM_TOL:
+            raise SchemaError("poses", "quaternions must have unit norm", name)
     elif isinstance(msg, SubmapAnchors):
         if len(msg.submap_ids) != len(msg.T_world_submap):
             raise SchemaError("T_world_submap", f"{len(msg.T_world_submap)} poses for {len(msg.submap_ids)} ids", name)

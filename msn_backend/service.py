@@ -18,13 +18,14 @@ import time
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import zenoh
 
-from factors.builders import msg_from_pose3
+from factors.builders import array_from_pose3, pose_rows
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config
-from msn_backend.schema import Ack, Event, EventKind, PoseUpdate, SchemaError
+from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -156,7 +157,9 @@ class GraphNode:
 
     def _put(self, key: str, msg: msgspec.Struct) -> None:
         if self._session is not None:
-            self._session.put(key, schema.encode(msg), encoding=zenoh.Encoding(schema.encoding_of(type(msg))))
+            self._session.put(
+                key, schema.encode(msg), encoding=zenoh.Encoding(schema.encoding_of(type(msg))), express=True
+            )
 
     def _publish_event(self, ev: Event) -> None:
         if ev.kind is EventKind.INPUT_REJECTED or ev.kind is EventKind.RECOVERY:
@@ -164,19 +167,25 @@ class GraphNode:
         self._put(self.keys.out(ev.robot or "backend", "events"), ev)
 
     def _publish_poses(self, version: int, changed_keys: list[int]) -> None:
-        by_robot: dict[str, tuple[list[int], list[schema.Pose]]] = {}
-        keys = self.backend.keys
-        for k in changed_keys:
-            kind, robot, index = keys.decode(k)
-            if kind != "x":
-                continue
-            ids, poses = by_robot.setdefault(robot, ([], []))
+        poses = [k for k in changed_keys if self.backend.keys.decode(k)[0] == "x"]
+        if not poses:
+            return
+        core = self.backend.core
+        if 8 * len(poses) < len(core.keys()):  # a few poses moved: ask iSAM2 for just those
+            rows = np.array([array_from_pose3(core.pose(k)) for k in poses])
+        else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
+            keys, all_rows = pose_rows(core.estimate())
+            row_of = dict(zip(keys, range(len(keys)), strict=True))
+            rows = all_rows[[row_of[k] for k in poses]]
+        by_robot: dict[str, tuple[list[int], list[int]]] = {}
+        for n, k in enumerate(poses):
+            _, robot, index = self.backend.keys.decode(k)
+            ids, picks = by_robot.setdefault(robot, ([], []))
             ids.append(index)
-            poses.append(msg_from_pose3(self.backend.core.pose(k)))
-        for robot, (ids, poses) in by_robot.items():
-            self._put(
-                self.keys.out(robot, "poses"), PoseUpdate(graph_version=version, robot=robot, ids=ids, poses=poses)
-            )
+            picks.append(n)
+        for robot, (ids, picks) in by_robot.items():
+            msg = PoseUpdate(graph_version=version, robot=robot, ids=ids, poses=Array.from_numpy(rows[picks]))
+            self._put(self.keys.out(robot, "poses"), msg)
 
     def _publish_acks(self, force: bool = False) -> None:
         for source, robot in self._robot_of_source.items():

@@ -186,7 +186,7 @@ class GraphCore:
         t0 = time.perf_counter()
         before = self.estimate()
         seed = gtsam.Values(values)
-        for k in before.keys():  # noqa: SIM118 (gtsam.Values)
+        for k in before.keys():
             if not seed.exists(k):
                 seed.insert(k, before.atPose3(k))
         self.rebuild(seed)

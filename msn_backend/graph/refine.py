@@ -17,7 +17,7 @@ import gtsam
 import msgspec
 import numpy as np
 
-from factors.builders import array_from_pose3, graph_from_records, pose3_from_array
+from factors.builders import graph_from_records, pose3_from_array, pose_rows
 from factors.records import FactorRecord
 from msn_backend.config import Initialization, RefinementConfig
 
@@ -62,8 +62,7 @@ class RefineOutcome:
 
 
 def values_to_arrays(values: gtsam.Values) -> tuple[list[int], np.ndarray]:
-    keys = list(values.keys())
-    return keys, np.array([array_from_pose3(values.atPose3(k)) for k in keys]).reshape(-1, 7)
+    return pose_rows(values)
 
 
 def arrays_to_values(keys: list[int], poses: np.ndarray) -> gtsam.Values:

@@ -70,3 +70,22 @@ def test_key_scheme_multi_robot():
     assert keys.decode(b) == ("x", "beta", 7)
     assert keys.describe(keys.submap("alpha", 3)) == "s:alpha:3"
     assert KeyScheme(["alpha", "beta"]).pose("beta", 7) == b  # same order, same keys
+
+
+def test_vectorized_pose_rows_match_gtsam():
+    from factors.builders import array_from_pose3, pose_rows
+
+    v = gtsam.Values()
+    poses = [random_pose() for _ in range(200)] + [
+        gtsam.Pose3(gtsam.Rot3.Rx(np.pi), np.zeros(3)),
+        gtsam.Pose3(gtsam.Rot3.Ry(np.pi - 1e-9), np.zeros(3)),
+    ]
+    for i, T in enumerate(poses):
+        v.insert(i, T)
+    keys, rows = pose_rows(v)
+    assert keys == list(range(len(poses)))
+    for i, T in enumerate(poses):
+        ref = array_from_pose3(T)
+        if abs(ref[6]) < 1e-6:  # q and -q are the same rotation when qw is ~0
+            ref = ref if np.dot(ref[3:], rows[i, 3:]) > 0 else np.concatenate([ref[:3], -ref[3:]])
+        np.testing.assert_allclose(rows[i], ref, atol=1e-9)

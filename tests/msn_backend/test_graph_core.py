@@ -40,7 +40,7 @@ def test_changed_keys_cover_every_moved_estimate(cfg):
         after = core.estimate()
         moved = {
             k
-            for k in before.keys()  # noqa: SIM118 (gtsam.Values)
+            for k in before.keys()
             if np.abs(before.atPose3(k).matrix() - after.atPose3(k).matrix()).max() > cfg.graph.change_tolerance
         }
         assert moved <= set(result.changed_keys), f"update {i} missed {moved - set(result.changed_keys)}"

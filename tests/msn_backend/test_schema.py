@@ -157,3 +157,16 @@ def test_self_loop_and_negative_ids():
 
 def test_bad_robot_name():
     reject(rel(robot="r 1"), "robot", "robot names")
+
+
+def test_pose_update_arrays():
+    from msn_backend.schema import PoseUpdate
+
+    rows = np.array([[1.0, 2, 3, 0, 0, 0, 1], [0, 0, 0, 0, 0, 1, 0]])
+    u = PoseUpdate(graph_version=3, robot="r1", ids=[4, 5], poses=Array.from_numpy(rows))
+    back = roundtrip(u)
+    np.testing.assert_array_equal(back.pose_of()[5], rows[1])
+    reject(PoseUpdate(graph_version=3, robot="r1", ids=[4], poses=Array.from_numpy(rows)), "poses", "2 poses for 1")
+    bad = rows.copy()
+    bad[0, 6] = 2.0
+    reject(PoseUpdate(graph_version=3, robot="r1", ids=[4, 5], poses=Array.from_numpy(bad)), "poses", "unit norm")

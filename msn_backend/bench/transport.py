@@ -1,0 +1,124 @@
+"""``msn-backend bench transport``: the ``bench pgo`` stream over Zenoh through the real backend process."""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from frontends.client import BackendClient
+from frontends.posegraph import read_pose_graph, stream
+from msn_backend.backend import Backend
+from msn_backend.bench.pgo import encoded_stream, feed
+from msn_backend.config import Config, dump_config
+from msn_backend.launch import BackendProcess, free_port
+from msn_backend.schema import PoseUpdate
+
+
+def _send(client: BackendClient, batches, sent_at: dict[int, float] | None, period_s: float = 0.0) -> None:
+    t0 = time.perf_counter()
+    for n, batch in enumerate(batches):
+        if period_s:
+            time.sleep(max(0.0, t0 + n * period_s - time.perf_counter()))
+        if sent_at is not None:
+            sent_at[batch[0].id] = time.perf_counter()
+        for m in batch:
+            client.send(m)
+
+
+def _over_zenoh(
+    path: Path, cfg_file: Path, tmp: Path, robots: int, measure_latency: bool, period_s: float = 0.0, tag: str = ""
+) -> dict:
+    graph = read_pose_graph(path)
+    plans = {f"robot{i}": list(stream(graph, robot=f"robot{i}", source=f"bench-{i}")) for i in range(robots)}
+    n_msgs = sum(len(b) for batches in plans.values() for b in batches)
+    sent_at: dict[int, float] = {}
+    latency: dict[int, float] = {}
+
+    def on_update(u: PoseUpdate) -> None:
+        now = time.perf_counter()
+        for i in u.ids:
+            if i in sent_at and i not in latency:
+                latency[i] = now - sent_at[i]
+
+    with BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file) as backend:
+        clients = [
+            BackendClient(
+                [backend.endpoint],
+                robot=r,
+                source=f"bench-{i}",
+                on_pose_update=on_update if (measure_latency and i == 0) else None,
+            )
+            for i, r in enumerate(plans)
+        ]
+        try:
+            for c in clients:
+                if not c.wait_backend(30):
+                    raise RuntimeError("backend did not come up")
+            t0 = time.perf_counter()
+            threads = [
+                threading.Thread(target=_send, args=(c, plans[c.robot], sent_at if i == 0 else None))
+                for i, c in enumerate(clients)
+            ]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            for c in clients:
+                if not c.wait_acked(timeout=600):
+                    raise RuntimeError(f"{c.source}: not everything was acknowledged")
+            last = plans["robot0"][-1][0].id
+            deadline = time.monotonic() + 120
+            while measure_latency and last not in latency and time.monotonic() < deadline:
+                time.sleep(0.001)
+            total = time.perf_counter() - t0
+        finally:
+            for c in clients:
+                c.close()
+    out = {"total_s": total, "msgs_per_s": n_msgs / total, "messages": n_msgs}
+    if measure_latency:
+        lat = np.array(list(latency.values())) * 1e3
+        out.update(
+            e2e_p50_ms=float(np.percentile(lat, 50)),
+            e2e_p99_ms=float(np.percentile(lat, 99)),
+            e2e_samples=int(lat.size),
+        )
+    return out
+
+
+def run(path: str | Path, cfg: Config) -> dict:
+    path = Path(path)
+    out: dict = {"benchmark": "transport", "dataset": path.name}
+    with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
+        tmp = Path(tmp)
+        batches = encoded_stream(path, cfg)
+        backend = Backend.create(cfg, tmp / "inproc")
+        t0 = time.perf_counter()
+        feed(backend, batches)  # until the last pose is in the graph, as total_s over Zenoh
+        out["inproc_total_s"] = time.perf_counter() - t0
+        summary = backend.close()
+        out["inproc_p99_update_ms"] = summary["p99_update_ms"]
+        cfg_file = tmp / "config.yaml"
+        cfg_file.write_text(dump_config(cfg))
+        # Latency without a backlog: new poses at half the rate the in-process core sustains.
+        period = 2.0 * out["inproc_total_s"] / len(batches)
+        paced = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, period_s=period, tag="-paced")
+        one = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True)
+        four = _over_zenoh(path, cfg_file, tmp, robots=4, measure_latency=False)
+    out.update(
+        total_s=one["total_s"],
+        msgs_per_s=one["msgs_per_s"],
+        msgs_per_s_4_frontends=four["msgs_per_s"],
+        total_s_4_frontends=four["total_s"],
+        e2e_p50_ms=paced["e2e_p50_ms"],
+        e2e_p99_ms=paced["e2e_p99_ms"],
+        e2e_samples=paced["e2e_samples"],
+        e2e_rate_hz=1.0 / period,
+        e2e_saturated_p50_ms=one["e2e_p50_ms"],
+        e2e_saturated_p99_ms=one["e2e_p99_ms"],
+        overhead_ratio=one["total_s"] / out["inproc_total_s"],
+    )
+    return out
