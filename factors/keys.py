@@ -11,6 +11,7 @@ from __future__ import annotations
 import string
 
 import gtsam
+import numpy as np
 
 POSE_CHR = "x"
 SUBMAP_CHR = "s"
@@ -64,6 +65,18 @@ class KeyScheme:
         if robot is None:
             raise KeySchemeError(f"key {key} has unknown robot label {label!r}")
         return chr(sym.chr()), robot, sym.index()
+
+    def split(self, keys) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """Vectorized :meth:`decode` of many keys: (kind characters, robot names, indices).
+
+        ``LabeledSymbol`` packs the kind character in the top 8 bits, the robot label in the next 8 and the
+        index in the low 48.
+        """
+        k = np.asarray(keys, dtype=np.uint64)
+        kinds = (k >> np.uint64(56)).astype(np.uint8)
+        labels = ((k >> np.uint64(48)) & np.uint64(0xFF)).astype(np.uint8)
+        robots = [self._robot_of.get(chr(c), "") for c in labels.tolist()]
+        return kinds, robots, (k & np.uint64(MAX_INDEX)).astype(np.int64)
 
     def describe(self, key: int) -> str:
         """Human-readable key, e.g. ``x:robot1:42``."""

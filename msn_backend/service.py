@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 
 from factors.builders import array_from_pose3, pose_rows
+from factors.keys import POSE_CHR
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 
 MAX_BATCH = 256
 POLL_S = 0.0005
+LINGER_S = 0.0005
 CHANNEL = 100_000
 
 
@@ -93,12 +95,12 @@ class GraphNode:
     # -- one round of work --------------------------------------------------------------------------------
 
     def _step(self, inbound, queries_state, queries_graph, alive, samples_only: bool = False) -> bool:
-        samples = []
-        while len(samples) < MAX_BATCH:
-            s = inbound.try_recv()
-            if s is None:
-                break
-            samples.append(s)
+        samples = self._drain(inbound)
+        if samples and len(samples) < MAX_BATCH:
+            # A front-end sends a pose as a burst (keyframe, odometry, loops): linger a moment so one update
+            # takes the whole burst instead of splitting it over two iSAM2 updates.
+            time.sleep(LINGER_S)
+            samples += self._drain(inbound, MAX_BATCH - len(samples))
         for s in samples:
             self._ingest(s)
         if samples:
@@ -128,6 +130,13 @@ class GraphNode:
             )
             busy = True
         return busy
+
+    @staticmethod
+    def _drain(inbound, limit: int = MAX_BATCH) -> list:
+        samples = []
+        while len(samples) < limit and (s := inbound.try_recv()) is not None:
+            samples.append(s)
+        return samples
 
     def _ingest(self, sample) -> None:
         key = str(sample.key_expr)
@@ -167,24 +176,24 @@ class GraphNode:
         self._put(self.keys.out(ev.robot or "backend", "events"), ev)
 
     def _publish_poses(self, version: int, changed_keys: list[int]) -> None:
-        poses = [k for k in changed_keys if self.backend.keys.decode(k)[0] == "x"]
-        if not poses:
+        kinds, robots, indices = self.backend.keys.split(changed_keys)
+        is_pose = kinds == ord(POSE_CHR)
+        if not is_pose.any():
             return
+        poses = np.asarray(changed_keys, dtype=np.uint64)[is_pose]
         core = self.backend.core
         if 8 * len(poses) < len(core.keys()):  # a few poses moved: ask iSAM2 for just those
-            rows = np.array([array_from_pose3(core.pose(k)) for k in poses])
+            rows = np.array([array_from_pose3(core.pose(int(k))) for k in poses])
         else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
             keys, all_rows = pose_rows(core.estimate())
-            row_of = dict(zip(keys, range(len(keys)), strict=True))
-            rows = all_rows[[row_of[k] for k in poses]]
-        by_robot: dict[str, tuple[list[int], list[int]]] = {}
-        for n, k in enumerate(poses):
-            _, robot, index = self.backend.keys.decode(k)
-            ids, picks = by_robot.setdefault(robot, ([], []))
-            ids.append(index)
-            picks.append(n)
-        for robot, (ids, picks) in by_robot.items():
-            msg = PoseUpdate(graph_version=version, robot=robot, ids=ids, poses=Array.from_numpy(rows[picks]))
+            rows = all_rows[np.searchsorted(np.asarray(keys, dtype=np.uint64), poses)]
+        robots = [r for r, p in zip(robots, is_pose, strict=True) if p]
+        indices = indices[is_pose]
+        for robot in sorted(set(robots)):
+            mine = np.array([r == robot for r in robots])
+            msg = PoseUpdate(
+                graph_version=version, robot=robot, ids=indices[mine].tolist(), poses=Array.from_numpy(rows[mine])
+            )
             self._put(self.keys.out(robot, "poses"), msg)
 
     def _publish_acks(self, force: bool = False) -> None:

@@ -89,3 +89,13 @@ def test_vectorized_pose_rows_match_gtsam():
         if abs(ref[6]) < 1e-6:  # q and -q are the same rotation when qw is ~0
             ref = ref if np.dot(ref[3:], rows[i, 3:]) > 0 else np.concatenate([ref[:3], -ref[3:]])
         np.testing.assert_allclose(rows[i], ref, atol=1e-9)
+
+
+def test_vectorized_key_split_matches_gtsam():
+    keys = KeyScheme(["alpha", "beta"])
+    ks = [keys.pose("alpha", 0), keys.pose("beta", 2**40 + 3), keys.submap("beta", 7)]
+    kinds, robots, idx = keys.split(ks)
+    assert [chr(c) for c in kinds] == ["x", "x", "s"]
+    assert robots == ["alpha", "beta", "beta"]
+    assert idx.tolist() == [0, 2**40 + 3, 7]
+    assert [keys.decode(k) for k in ks] == [(chr(c), r, i) for c, r, i in zip(kinds, robots, idx.tolist(), strict=True)]
