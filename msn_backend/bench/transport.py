@@ -18,31 +18,36 @@ from msn_backend.launch import BackendProcess, free_port
 from msn_backend.schema import PoseUpdate
 
 
-def _send(client: BackendClient, batches, sent_at: dict[int, float] | None, period_s: float = 0.0) -> None:
-    t0 = time.perf_counter()
-    for n, batch in enumerate(batches):
-        if period_s:
-            time.sleep(max(0.0, t0 + n * period_s - time.perf_counter()))
+def _send(client: BackendClient, batches, sent_at: dict[int, float] | None, arrived: threading.Event | None) -> None:
+    """Send every pose; with ``arrived``, wait for each pose's PoseUpdate before the next (closed loop)."""
+    for batch in batches:
+        if arrived is not None:
+            arrived.clear()
         if sent_at is not None:
             sent_at[batch[0].id] = time.perf_counter()
         for m in batch:
             client.send(m)
+        if arrived is not None and not arrived.wait(timeout=30):
+            raise RuntimeError(f"no PoseUpdate for pose {batch[0].id} within 30 s")
 
 
 def _over_zenoh(
-    path: Path, cfg_file: Path, tmp: Path, robots: int, measure_latency: bool, period_s: float = 0.0, tag: str = ""
+    path: Path, cfg_file: Path, tmp: Path, robots: int, measure_latency: bool, closed_loop: bool = False, tag: str = ""
 ) -> dict:
     graph = read_pose_graph(path)
     plans = {f"robot{i}": list(stream(graph, robot=f"robot{i}", source=f"bench-{i}")) for i in range(robots)}
     n_msgs = sum(len(b) for batches in plans.values() for b in batches)
     sent_at: dict[int, float] = {}
     latency: dict[int, float] = {}
+    arrived = threading.Event() if closed_loop else None
 
     def on_update(u: PoseUpdate) -> None:
         now = time.perf_counter()
         for i in u.ids:
             if i in sent_at and i not in latency:
                 latency[i] = now - sent_at[i]
+                if arrived is not None:
+                    arrived.set()
 
     with BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file) as backend:
         clients = [
@@ -60,7 +65,7 @@ def _over_zenoh(
                     raise RuntimeError("backend did not come up")
             t0 = time.perf_counter()
             threads = [
-                threading.Thread(target=_send, args=(c, plans[c.robot], sent_at if i == 0 else None))
+                threading.Thread(target=_send, args=(c, plans[c.robot], sent_at if i == 0 else None, arrived))
                 for i, c in enumerate(clients)
             ]
             for t in threads:
@@ -103,9 +108,8 @@ def run(path: str | Path, cfg: Config) -> dict:
         out["inproc_p99_update_ms"] = summary["p99_update_ms"]
         cfg_file = tmp / "config.yaml"
         cfg_file.write_text(dump_config(cfg))
-        # Latency without a backlog: new poses at half the rate the in-process core sustains.
-        period = 2.0 * out["inproc_total_s"] / len(batches)
-        paced = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, period_s=period, tag="-paced")
+        # Latency without a backlog: each pose is sent when the previous one's PoseUpdate arrived.
+        paced = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, closed_loop=True, tag="-closed")
         one = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True)
         four = _over_zenoh(path, cfg_file, tmp, robots=4, measure_latency=False)
     out.update(
@@ -116,7 +120,7 @@ def run(path: str | Path, cfg: Config) -> dict:
         e2e_p50_ms=paced["e2e_p50_ms"],
         e2e_p99_ms=paced["e2e_p99_ms"],
         e2e_samples=paced["e2e_samples"],
-        e2e_rate_hz=1.0 / period,
+        e2e_closed_loop_total_s=paced["total_s"],
         e2e_saturated_p50_ms=one["e2e_p50_ms"],
         e2e_saturated_p99_ms=one["e2e_p99_ms"],
         overhead_ratio=one["total_s"] / out["inproc_total_s"],
