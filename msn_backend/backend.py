@@ -135,6 +135,7 @@ class Backend:
         self._ack_points: deque[tuple[int, dict[str, int]]] = deque()  # (journal entries, contiguous seqs)
         self._acked: dict[str, int] = {}
         self._closed = False
+        self._pending_housekeeping = False
 
     # -- lifecycle ----------------------------------------------------------------------------------------
 
@@ -378,8 +379,12 @@ class Backend:
         ready.sort(key=lambda r: r.id)
         return ready, values
 
-    def commit(self) -> UpdateResult | None:
-        """One iSAM2 update with everything submitted since the last commit; journal durable before return."""
+    def commit(self, housekeeping: bool = True) -> UpdateResult | None:
+        """One iSAM2 update with everything submitted since the last commit.
+
+        With ``housekeeping=False`` the caller publishes the result first and then calls :meth:`housekeeping`
+        (snapshots, starting and applying refinements), so no output waits for them.
+        """
         t0 = time.perf_counter()
         journaling = self.journal is not None and not self._replaying
         if journaling:  # group commit: the disk works while iSAM2 does
@@ -402,7 +407,9 @@ class Backend:
                 self._journal_entries += 1
         if result is not None and not self._replaying:
             self.update_latencies_s.append(time.perf_counter() - t0)
-            self._after_update()
+            self._pending_housekeeping = True
+            if housekeeping:
+                self.housekeeping()
         return result
 
     def _join_robots(self, ready: list[FactorRecord]) -> tuple[list[FactorRecord], list[int]]:
@@ -437,10 +444,15 @@ class Backend:
         dropped = set(drop)
         return [r for r in ready if r.id not in dropped], drop
 
-    def _after_update(self) -> None:
-        every = self.cfg.storage.snapshot_every_updates
-        if self.session is not None and every > 0 and self.stats.updates % every == 0:
-            self.write_snapshot()
+    def housekeeping(self) -> None:
+        """Periodic snapshot after updates; refinement results and triggers (cheap to call when idle too)."""
+        if self._replaying:
+            return
+        if self._pending_housekeeping:
+            self._pending_housekeeping = False
+            every = self.cfg.storage.snapshot_every_updates
+            if self.session is not None and every > 0 and self.stats.updates % every == 0:
+                self.write_snapshot()
         if self._worker is None:
             return
         try:

@@ -104,9 +104,10 @@ class GraphNode:
         for s in samples:
             self._ingest(s)
         if samples:
-            result = self.backend.commit()
+            result = self.backend.commit(housekeeping=False)
             if result is not None:
                 self._publish_poses(result.version, result.changed_keys)
+        self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
         self._publish_acks()
         busy = bool(samples)
         if samples_only:
