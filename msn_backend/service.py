@@ -106,7 +106,7 @@ class GraphNode:
         if samples:
             result = self.backend.commit(housekeeping=False)
             if result is not None:
-                self._publish_poses(result.version, result.changed_keys)
+                self._publish_poses(result.version, result.changed_keys, result.new_keys)
         self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
         self._publish_acks()
         busy = bool(samples)
@@ -176,18 +176,28 @@ class GraphNode:
             log.warning("%s: %s", ev.kind.value, ev.message)
         self._put(self.keys.out(ev.robot or "backend", "events"), ev)
 
-    def _publish_poses(self, version: int, changed_keys: list[int]) -> None:
-        kinds, robots, indices = self.backend.keys.split(changed_keys)
+    def _publish_poses(self, version: int, changed_keys: list[int], new_keys: list[int]) -> None:
+        """New poses first, in a small message (a tracker waits for exactly those), then everything else
+        that moved; both carry the same graph version."""
+        if new_keys:
+            self._publish_pose_rows(version, new_keys)
+        fresh = set(new_keys)
+        moved = [k for k in changed_keys if k not in fresh]
+        if moved:
+            self._publish_pose_rows(version, moved)
+
+    def _publish_pose_rows(self, version: int, keys: list[int]) -> None:
+        kinds, robots, indices = self.backend.keys.split(keys)
         is_pose = kinds == ord(POSE_CHR)
         if not is_pose.any():
             return
-        poses = np.asarray(changed_keys, dtype=np.uint64)[is_pose]
+        poses = np.asarray(keys, dtype=np.uint64)[is_pose]
         core = self.backend.core
-        if 8 * len(poses) < len(core.keys()):  # a few poses moved: ask iSAM2 for just those
+        if 8 * len(poses) < len(core.keys()):  # a few poses: ask iSAM2 for just those
             rows = np.array([array_from_pose3(core.pose(int(k))) for k in poses])
         else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
-            keys, all_rows = pose_rows(core.estimate())
-            rows = all_rows[np.searchsorted(np.asarray(keys, dtype=np.uint64), poses)]
+            all_keys, all_rows = pose_rows(core.estimate())
+            rows = all_rows[np.searchsorted(np.asarray(all_keys, dtype=np.uint64), poses)]
         robots = [r for r, p in zip(robots, is_pose, strict=True) if p]
         indices = indices[is_pose]
         for robot in sorted(set(robots)):

@@ -40,6 +40,8 @@ class UpdateResult:
     duration_s: float
     recoveries: list[int] = field(default_factory=list)
     """Keys near which an indeterminant system was damped during this update."""
+    new_keys: list[int] = field(default_factory=list)
+    """Keys that entered the graph with this update (also in ``changed_keys``)."""
 
 
 def isam2_params(cfg: GraphConfig) -> gtsam.ISAM2Params:
@@ -164,6 +166,7 @@ class GraphCore:
             removed_records=remove,
             duration_s=time.perf_counter() - t0,
             recoveries=recoveries,
+            new_keys=sorted(new_values),
         )
 
     def rebuild(self, values: gtsam.Values | None = None) -> None:
