@@ -91,8 +91,13 @@ class BackendClient:
 
     def _publish(self, entry: tuple[str, bytes, str, float]) -> None:
         key, data, encoding, _ = entry
+        # BLOCK: never drop a measurement under congestion; express: do not wait to fill a batch.
         self._session.put(
-            key, data, encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
+            key,
+            data,
+            encoding=zenoh.Encoding(encoding),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            express=True,
         )
 
     def resend(self) -> int:

@@ -64,3 +64,42 @@ def test_cli_rejects_bad_config(tmp_path):
         timeout=60,
     )
     assert out.returncode == 2 and "graph.kernal" in out.stderr
+
+
+def test_demo_runs_the_service_end_to_end(tmp_path):
+    path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    run = tmp_path / "demo"
+    out = subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", "demo", "--dataset", str(path), "--run-dir", str(run)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    assert "125 poses, 298 factors" in out.stdout and "all acknowledged: True" in out.stdout
+    ratio = float(out.stdout.split("error ratio")[1].split()[0])
+    assert ratio <= 1.001
+    assert (run / "summary.json").is_file() and list((run / "snapshots").glob("*.msgpack"))
+
+
+def test_bench_transport_json(tmp_path):
+    path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
+    out = subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", "bench", "transport", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in [
+        "e2e_p50_ms",
+        "e2e_p99_ms",
+        "msgs_per_s",
+        "msgs_per_s_4_frontends",
+        "total_s",
+        "inproc_total_s",
+        "overhead_ratio",
+    ]:
+        assert key in result and result[key] > 0, key
+    assert result["benchmark"] == "transport" and result["e2e_samples"] == 9

@@ -243,9 +243,9 @@ def test_killed_frontend_is_seen_through_liveliness(backend_process):
     assert all(e.source == "doomed" for e in events)
 
 
-def robot_stream(client, robot, x0):
+def robot_stream(client, robot, x0, first=0):
     ident_q = [0.0, 0.0, 0.0, 1.0]
-    for i in range(4):
+    for i in range(first, 4):
         client.send(client.stamp(Keyframe, id=i, T_world_cam=Pose(t=[x0 + i, 0.0, 0.0], q=ident_q)))
         if i:
             client.send(
@@ -269,8 +269,11 @@ def test_two_robots_one_graph(backend_process, tmp_path):
         BackendClient([backend.endpoint], robot="b", source="fb") as cb,
     ):
         assert ca.wait_backend(10) and cb.wait_backend(10)
+        # Robot a must be the first robot the backend hears of: its map is the one b joins.
+        ca.send(ca.stamp(Keyframe, id=0, T_world_cam=Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])))
+        assert ca.wait_acked(timeout=30)
         threads = [
-            threading.Thread(target=robot_stream, args=(ca, "a", 0.0)),
+            threading.Thread(target=robot_stream, args=(ca, "a", 0.0, 1)),
             threading.Thread(target=robot_stream, args=(cb, "b", 3.4)),
         ]
         for t in threads:
