@@ -1,7 +1,7 @@
 """``msn-backend serve``: the graph node as a Zenoh service.
 
 One Zenoh router session. Inbound samples, queries and liveliness changes are buffered by Zenoh's own FIFO
-channels (in Rust, without the GIL), and one worker thread pulls them: decode + validate, then
+channels (in Rust, without the GIL), and the main thread pulls them: decode + validate, then
 :class:`~msn_backend.backend.Backend` (journal, records, iSAM2), then publish poses, events and acks. So
 nothing waits on the GIL that GTSAM holds during an update, and the Backend is only ever touched by one
 thread. When samples pile up, the worker takes them as one batch and makes one iSAM2 update.
@@ -66,11 +66,6 @@ class GraphNode:
                 self.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
             )
             token = session.liveliness().declare_token(self.keys.backend_alive)
-            log.warning(
-                "msn-backend serving on %s (run dir %s)",
-                self.listen or self.cfg.zenoh.listen,
-                self.backend.session.path if self.backend.session else "-",
-            )
             print(f"msn-backend ready: {json.dumps(self.state())}", flush=True)
             while not self.stop.is_set():
                 busy = self._step(inbound, queries_state, queries_graph, alive)
