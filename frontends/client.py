@@ -53,6 +53,7 @@ class BackendClient:
         self._acked_cv = threading.Condition(self._lock)
         self.backend_online = threading.Event()
         self.resends = 0
+        # client_config: client mode, multicast and gossip scouting off, only the given (loopback) endpoints.
         self._session = zenoh.open(client_config(connect))
         self._token = self._session.liveliness().declare_token(self.keys.alive(robot, self.source))
         self._subs = [

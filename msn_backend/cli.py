@@ -48,12 +48,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from msn_backend.bench import transport
 
         result = transport.run(args.path, cfg)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k:24s} {v}")
+    _print_report(result, args.json)
     return 0
+
+
+def _print_report(report: dict, as_json: bool) -> None:
+    """One JSON object on one line (what scripts parse), or aligned ``key value`` lines for people."""
+    if as_json:
+        print(json.dumps(report))
+        return
+    width = max(map(len, report), default=0) + 2
+    for k, v in report.items():
+        print(f"{k:{width}s}{v}")
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -78,12 +84,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_inspect(args: argparse.Namespace) -> int:
     from msn_backend.inspect import summarize
 
-    report = summarize(args.run_dir)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for k, v in report.items():
-            print(f"{k:18s} {v}")
+    _print_report(summarize(args.run_dir), args.json)
     return 0
 
 

@@ -56,6 +56,7 @@ class GraphNode:
     # -- lifecycle ----------------------------------------------------------------------------------------
 
     def run(self) -> int:
+        # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
         zc = zenoh_config(self.cfg.zenoh, listen=self.listen, config_file=self.zenoh_file)
         self._session = session = zenoh.open(zc)
         try:
