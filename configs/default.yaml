@@ -33,8 +33,10 @@ graph:
 refinement:
   # Run batch refinement of the whole graph in a worker process.
   enabled: true
-  # Start batch LM from the current estimate, chordal init, or the best of both.
-  initialization: best
+  # Background refinements: LM from the current estimate, chordal init, or best of both.
+  initialization: estimate
+  # The refinement at shutdown: the same choice (best: try both, keep the lower error).
+  final_initialization: best
   # Levenberg-Marquardt iteration limit.
   max_iterations: 100
   # Levenberg-Marquardt relative error tolerance.

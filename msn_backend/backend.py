@@ -31,7 +31,7 @@ from factors.covariance import isotropic
 from factors.keys import KeyScheme
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
-from msn_backend.config import Config, load_config
+from msn_backend.config import Config, Initialization, load_config
 from msn_backend.graph.core import GraphCore, UpdateResult
 from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine, reply_from_outcome
 from msn_backend.schema import Event, EventKind, Keyframe, LoopCandidate, PosePrior, RelativePose, SchemaError
@@ -199,22 +199,28 @@ class Backend:
         self._closed = True
         self.commit()
         rc = self.cfg.refinement
+        final = rc.enabled and rc.on_shutdown and bool(self.core.records)
         if self._worker is not None:
             try:
                 if self._worker.busy:
                     self._handle_reply(self._worker.poll(timeout=None))
-                if rc.on_shutdown and self.core.records:
-                    self._start_refinement()
+                if final:
+                    self._start_refinement(rc.final_initialization)
                     self._handle_reply(self._worker.poll(timeout=None))
+                    final = False
             except RuntimeError as exc:
                 self._worker_failed(exc)
             else:
                 self._worker.close()
                 self._worker = None
-        elif rc.enabled and rc.on_shutdown and self.core.records:
+        if final:
             # No worker process (disabled or dead): the session is ending, so solve in-process.
             out = refine(
-                self.core.records, self.core.estimate(), rc.initialization, rc.max_iterations, rc.relative_error_tol
+                self.core.records,
+                self.core.estimate(),
+                rc.final_initialization,
+                rc.max_iterations,
+                rc.relative_error_tol,
             )
             self._handle_reply(reply_from_outcome(out))
         summary = self.summary()
@@ -476,8 +482,9 @@ class Backend:
 
     # -- refinement ---------------------------------------------------------------------------------------
 
-    def _start_refinement(self) -> None:
-        self._worker.submit(self.core.records, self.core.estimate(), self.cfg.refinement.initialization)
+    def _start_refinement(self, initialization: Initialization | None = None) -> None:
+        init = initialization or self.cfg.refinement.initialization
+        self._worker.submit(self.core.records, self.core.estimate(), init)
         self._last_refine_start = time.perf_counter()
         self.stats.loops_since_refinement = 0
         self.stats.refinements_started += 1
