@@ -38,27 +38,21 @@ CHANNEL = 100_000
 
 
 class GraphNode:
-    def __init__(
-        self, cfg: Config, backend: Backend, *, listen: list[str] | None = None, zenoh_file: str | Path | None = None
-    ):
+    def __init__(self, cfg: Config, backend: Backend, session: zenoh.Session):
         self.cfg = cfg
         self.backend = backend
         self.keys = Keys(cfg.zenoh.prefix)
-        self.listen = listen
-        self.zenoh_file = zenoh_file
         self.stop = threading.Event()
         self._robot_of_source: dict[str, str] = {}
         self._acked: dict[str, int] = {}
         self._started = time.time()
         self.backend.on_event = self._publish_event
-        self._session: zenoh.Session | None = None
+        self._session = session
 
     # -- lifecycle ----------------------------------------------------------------------------------------
 
     def run(self) -> int:
-        # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
-        zc = zenoh_config(self.cfg.zenoh, listen=self.listen, config_file=self.zenoh_file)
-        self._session = session = zenoh.open(zc)
+        session = self._session
         try:
             inbound = session.declare_subscriber(self.keys.inbound_all, zenoh.handlers.FifoChannel(CHANNEL))
             queries_state = session.declare_queryable(self.keys.state, zenoh.handlers.FifoChannel(64))
@@ -228,8 +222,19 @@ def serve(
     listen: list[str] | None = None,
     zenoh_file: str | Path | None = None,
 ) -> int:
-    backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
-    node = GraphNode(cfg, backend, listen=listen, zenoh_file=zenoh_file)
+    # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
+    # The session opens first, so a busy port leaves no half-made run directory behind.
+    zc = zenoh_config(cfg.zenoh, listen=listen, config_file=zenoh_file)
+    try:
+        session = zenoh.open(zc)
+    except zenoh.ZError as exc:
+        raise RuntimeError(f"cannot open the Zenoh session on {listen or cfg.zenoh.listen}: {exc}") from None
+    try:
+        backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
+    except BaseException:
+        session.close()
+        raise
+    node = GraphNode(cfg, backend, session)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
     return node.run()
