@@ -46,6 +46,9 @@ from msn_backend.storage.session import CONFIG, KeyframeInfo, SessionDir, Snapsh
 
 log = logging.getLogger(__name__)
 
+DIGEST_WINDOW = 100_000
+"""Seqs per source below the ack point whose content is still compared on a re-send."""
+
 
 class InputRejected(ValueError):
     """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...)."""
@@ -120,7 +123,12 @@ class Backend:
         self.update_latencies_s: list[float] = []
         self.refinement_history: list[dict] = []
         self._next_record_id = 0
-        self._digests: dict[tuple[str, int], int] = {}  # (source, seq) -> crc32, to tell re-sends from reuse
+        # Per source, seq -> crc32 of the accepted message, to tell an exact re-send from a reused seq. Kept for
+        # the last DIGEST_WINDOW seqs below the ack point, so memory stays bounded on long sessions.
+        self._digests: dict[str, dict[int, int]] = {}
+        self._digests_pruned: dict[str, int] = {}
+        self.sources: dict[str, str] = {}
+        """Every source seen, with the robot it speaks for (where its acks go)."""
         self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
         self._robots_with_prior: set[str] = set()
         self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
@@ -188,6 +196,7 @@ class Backend:
         finally:
             self._replaying = False
         self._journal_entries = len(contents.entries)
+        self._acked = dict(self.seqs.contiguous)  # replayed entries are on disk: acknowledge them at once
         self.emit(
             EventKind.RECOVERY, f"replayed {len(contents.entries)} journal entries", entries=len(contents.entries)
         )
@@ -248,7 +257,7 @@ class Backend:
         raw = raw if raw is not None else schema.encode(msg)
         digest = zlib.crc32(raw)
         if self.seqs.seen(msg.source, msg.seq):
-            if self._digests.get((msg.source, msg.seq), digest) != digest:
+            if self._digests.get(msg.source, {}).get(msg.seq, digest) != digest:
                 self.stats.rejected += 1
                 exc = InputRejected(
                     msg, "seq", f"seq {msg.seq} of {msg.source} was already used by a different message"
@@ -276,7 +285,8 @@ class Backend:
             self.journal.append(MessageEntry(type(msg).__name__, raw))
             self._journal_entries += 1
         self.seqs.add(msg.source, msg.seq)
-        self._digests[(msg.source, msg.seq)] = digest
+        self._remember(msg.source, msg.seq, digest)
+        self.sources.setdefault(msg.source, msg.robot)
         if keyframe is not None:
             self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
             if records:  # the gauge prior of a robot's first keyframe
@@ -292,6 +302,16 @@ class Backend:
         self._next_record_id += len(records)
         self.stats.messages += 1
         return SubmitStatus.ACCEPTED
+
+    def _remember(self, source: str, seq: int, digest: int) -> None:
+        digests = self._digests.setdefault(source, {})
+        digests[seq] = digest
+        limit = self.seqs.contiguous.get(source, -1) - DIGEST_WINDOW
+        pruned = self._digests_pruned.get(source, -1)
+        while pruned < limit:
+            pruned += 1
+            digests.pop(pruned, None)
+        self._digests_pruned[source] = pruned
 
     def _rid(self, offset: int = 0) -> int:
         return self._next_record_id + offset

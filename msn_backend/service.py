@@ -43,7 +43,6 @@ class GraphNode:
         self.backend = backend
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
-        self._robot_of_source: dict[str, str] = {}
         self._acked: dict[str, int] = {}
         self._started = time.time()
         self.backend.on_event = self._publish_event
@@ -149,7 +148,6 @@ class GraphNode:
             self.backend.stats.rejected += 1
             self.backend.emit(EventKind.INPUT_REJECTED, f"{key}: {exc}", robot=robot, field=exc.field)
             return
-        self._robot_of_source.setdefault(msg.source, msg.robot)
         with contextlib.suppress(InputRejected):  # the backend has emitted the event with the reason
             self.backend.submit(msg, raw=raw)
 
@@ -198,7 +196,7 @@ class GraphNode:
             self._put(self.keys.out(robot, "poses"), msg)
 
     def _publish_acks(self, force: bool = False) -> None:
-        for source, robot in self._robot_of_source.items():
+        for source, robot in list(self.backend.sources.items()):
             seq = self.backend.acked(source)
             if seq >= 0 and (force or seq > self._acked.get(source, -1)):
                 self._acked[source] = seq

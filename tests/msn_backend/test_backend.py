@@ -130,3 +130,31 @@ def test_reused_seq_with_different_content_is_rejected(cfg):
         b.submit(kf(0, 3, x=3.0))
     assert (("r1", 3) not in b.keyframes) and b.stats.rejected == 1
     b.close()
+
+
+def test_replayed_messages_are_acknowledged_after_resume(cfg, tmp_path):
+    cfg.refinement.enabled = False
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    b.commit()
+    b.flush()
+    b.journal.close()  # a crash: no close()
+    resumed = Backend.resume(run, workers=False)
+    assert resumed.acked("fe-r1") == 2 and resumed.sources == {"fe-r1": "r1"}
+    resumed.close()
+
+
+def test_reuse_detection_memory_is_bounded(cfg, monkeypatch):
+    import msn_backend.backend as backend_module
+
+    monkeypatch.setattr(backend_module, "DIGEST_WINDOW", 5)
+    b = Backend.create(cfg, None, workers=False)
+    for i in range(40):
+        b.submit(kf(i, i, x=float(i)))
+    assert len(b._digests["fe-r1"]) <= 6
+    with pytest.raises(InputRejected, match="different message"):
+        b.submit(kf(38, 99, x=9.0))  # inside the window: still compared
+    assert b.submit(kf(2, 77)) is SubmitStatus.DUPLICATE  # long acknowledged: a plain duplicate
+    b.close()
