@@ -154,13 +154,13 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         i, j = _ids(rest, 2)
         v = _floats(rest[2:], 7 + 21, "measurement + information")
         info = upper_triangle_to_matrix(v[7:], 6)[np.ix_(SWAP_ROT_TRANS, SWAP_ROT_TRANS)]
-        graph.edges.append(Edge(i, j, Pose(t=v[0:3], q=_quat_xyzw(*v[3:7])), _cov(info), lineno))
+        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_xyzw(*v[3:7])), information_to_covariance(info), lineno))
         kinds.add("3d")
     elif tag == "EDGE3":
         i, j = _ids(rest, 2)
         v = _floats(rest[2:], 6 + 21, "measurement + information")
         info = upper_triangle_to_matrix(v[6:], 6)
-        graph.edges.append(Edge(i, j, Pose(t=v[0:3], q=_quat_from_rpy(*v[3:6])), _cov(info), lineno))
+        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_from_rpy(*v[3:6])), information_to_covariance(info), lineno))
         kinds.add("3d")
     elif tag in ("EDGE_SE2", "EDGE2"):
         i, j = _ids(rest, 2)
@@ -170,8 +170,8 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         else:  # TORO: I11 I12 I22 I33 I13 I23
             i11, i12, i22, i33, i13, i23 = v[3:]
             info = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
-        cov = _lift_planar_cov(_cov(info), sigma)
-        graph.edges.append(Edge(i, j, _planar_pose(*v[0:3]), cov, lineno))
+        cov = _lift_planar_cov(information_to_covariance(info), sigma)
+        _add_edge(graph, Edge(i, j, _planar_pose(*v[0:3]), cov, lineno))
         kinds.add("2d")
     elif tag == "FIX":
         _ids(rest, 1)
@@ -180,8 +180,6 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
             "unsupported record type (expected VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX_SE2, EDGE_SE2, "
             "VERTEX2, EDGE2, VERTEX3, EDGE3 or FIX)"
         )
-    if graph.edges and graph.edges[-1].line == lineno and graph.edges[-1].i == graph.edges[-1].j:
-        raise ValueError(f"edge joins vertex {graph.edges[-1].i} to itself")
 
 
 def _add_vertex(graph: PoseGraph, i: int, pose: Pose) -> None:
@@ -190,8 +188,10 @@ def _add_vertex(graph: PoseGraph, i: int, pose: Pose) -> None:
     graph.vertices[i] = pose
 
 
-def _cov(info: np.ndarray) -> np.ndarray:
-    return information_to_covariance(info)
+def _add_edge(graph: PoseGraph, edge: Edge) -> None:
+    if edge.i == edge.j:
+        raise ValueError(f"edge joins vertex {edge.i} to itself")
+    graph.edges.append(edge)
 
 
 # -- streaming -------------------------------------------------------------------------------------------

@@ -121,7 +121,6 @@ class Backend:
         self.events: deque[Event] = deque(maxlen=10_000)
         self.on_event: Callable[[Event], None] | None = None
         self.update_latencies_s: list[float] = []
-        self.refinement_history: list[dict] = []
         self._next_record_id = 0
         # Per source, seq -> crc32 of the accepted message, to tell an exact re-send from a reused seq. Kept for
         # the last DIGEST_WINDOW seqs below the ack point, so memory stays bounded on long sessions.
@@ -313,9 +312,6 @@ class Backend:
             digests.pop(pruned, None)
         self._digests_pruned[source] = pruned
 
-    def _rid(self, offset: int = 0) -> int:
-        return self._next_record_id + offset
-
     def _kf(self, msg: object, robot: str, kf_id: int, field: str) -> KeyframeState:
         kf = self.keyframes.get((robot, kf_id))
         if kf is None:
@@ -344,17 +340,17 @@ class Backend:
                     else isotropic(g.other_robot_prior_sigma, g.other_robot_prior_sigma)
                 )
                 origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
-                records.append(prior_record(self._rid(), key, msg.T_world_cam, cov, origin=origin))
+                records.append(prior_record(self._next_record_id, key, msg.T_world_cam, cov, origin=origin))
             return records, kf
         if isinstance(msg, RelativePose):
             (ra, ia), (rb, ib) = schema.endpoints(msg)
             a = self._kf(msg, ra, ia, "from_id")
             b = self._kf(msg, rb, ib, "to_id")
-            rec = record_from_relative(self._rid(), msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
+            rec = record_from_relative(self._next_record_id, msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
             return [rec], None
         if isinstance(msg, PosePrior):
             kf = self._kf(msg, msg.robot, msg.id, "id")
-            return [record_from_prior(self._rid(), msg, kf.key)], None
+            return [record_from_prior(self._next_record_id, msg, kf.key)], None
         if isinstance(msg, LoopCandidate):
             raise InputRejected(msg, "type", "this backend does not verify raw LoopCandidates yet; send RelativePose")
         raise InputRejected(msg, "type", f"unsupported message type {type(msg).__name__}")
@@ -512,44 +508,34 @@ class Backend:
     def _handle_reply(self, reply) -> None:
         if reply is None:
             return
-        entry = {
-            "graph_version": self.core.version,
-            "initial_error": reply.initial_error,
-            "final_error": reply.final_error,
+        numbers = {
             "initialization": reply.initialization,
-            "attempts": dict(reply.attempts),
             "iterations": reply.iterations,
             "duration_s": reply.duration_s,
-            "applied": False,
+            "batch_initial_error": reply.initial_error,
+            "batch_final_error": reply.final_error,
         }
         if reply.error:
-            entry["reason"] = reply.error
-            self.refinement_history.append(entry)
-            self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **_flat(reply.attempts))
+            self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **reply.attempts, **numbers)
             return
-        poses = np.frombuffer(reply.poses).reshape(-1, 7)
-        candidate = self._merged(arrays_to_values(reply.keys, poses))
+        candidate = self._merged(arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)))
         current = self.core.error()
         proposed = self.core.error(candidate)
-        entry["error_before_apply"] = current
-        entry["error_after_apply"] = proposed
-        if proposed < current * (1.0 - self.cfg.refinement.min_improvement):
-            rec = RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization)
+        applied = proposed < current * (1.0 - self.cfg.refinement.min_improvement)
+        if applied:
             if self.journal is not None:
-                self.journal.append(rec)
+                self.journal.append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
                 self._journal_entries += 1
-            self._apply_refinement(rec)
-            entry["applied"] = True
+            self.core.reseed(candidate)
             self.stats.refinements_applied += 1
-        else:
-            entry["reason"] = "no significant improvement over the incremental estimate"
-        self.refinement_history.append(entry)
         self.emit(
             EventKind.REFINEMENT,
-            f"refinement {'applied' if entry['applied'] else 'not applied'}: error {current:.6g} -> {proposed:.6g}",
+            f"refinement {'applied' if applied else 'not applied (no significant improvement)'}: "
+            f"error {current:.6g} -> {proposed:.6g}",
             error_before=current,
             error_after=proposed,
-            applied=int(entry["applied"]),
+            applied=int(applied),
+            **numbers,
         )
 
     def _merged(self, refined: gtsam.Values) -> gtsam.Values:
@@ -562,8 +548,8 @@ class Backend:
         return merged
 
     def _apply_refinement(self, entry: RefinementEntry) -> None:
-        values = self._merged(arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7)))
-        self.core.reseed(values)
+        """Replay of a journaled refinement; ``reseed`` keeps the estimate of keys the result lacks."""
+        self.core.reseed(arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7)))
 
     # -- outputs ------------------------------------------------------------------------------------------
 
@@ -653,7 +639,3 @@ class Backend:
             "p99_update_ms": pct(99),
             "max_update_ms": float(lat.max()) if lat.size else 0.0,
         }
-
-
-def _flat(d: dict[str, str]) -> dict[str, str]:
-    return {str(k): str(v) for k, v in d.items()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import sys
@@ -55,8 +56,6 @@ def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None,
         raise RuntimeError(f"backend exited with {rc}; its log: {backend.log}")
     report = summarize(run_dir)
     best, init = batch_optimum(run_dir, cfg)
-    import json
-
     stopped = [ln for ln in backend.output().splitlines() if ln.startswith("msn-backend stopped: ")]
     served = json.loads(stopped[-1].removeprefix("msn-backend stopped: ")) if stopped else {}
     return {

@@ -137,10 +137,7 @@ class GraphNode:
                 raise SchemaError("key", f"not an inbound key expression: {key}")
             raw = sample.payload.to_bytes()
             msg = schema.decode_with_encoding(raw, str(sample.encoding), max_bytes=self.cfg.storage.max_message_bytes)
-            expected = INBOUND_KINDS[parsed[2]]
-            if type(msg).__name__ not in (expected,) and not (
-                parsed[2] == "loop" and type(msg).__name__ in ("RelativePose", "LoopCandidate")
-            ):
+            if type(msg).__name__ not in INBOUND_KINDS[parsed[2]]:
                 raise SchemaError("type", f"{type(msg).__name__} does not belong on {key}", type(msg).__name__)
             if msg.robot != robot:
                 raise SchemaError("robot", f"message robot {msg.robot!r} differs from key robot {robot!r}")

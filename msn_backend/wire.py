@@ -14,8 +14,13 @@ import zenoh
 
 from msn_backend.config import ZenohConfig
 
-INBOUND_KINDS = {"keyframe": "Keyframe", "odometry": "RelativePose", "loop": None, "prior": "PosePrior"}
-"""Inbound key suffix -> message type (``loop`` carries RelativePose or LoopCandidate, told by encoding)."""
+INBOUND_KINDS = {
+    "keyframe": ("Keyframe",),
+    "odometry": ("RelativePose",),
+    "loop": ("RelativePose", "LoopCandidate"),
+    "prior": ("PosePrior",),
+}
+"""Inbound key suffix -> the message types it may carry (told apart by the Zenoh encoding)."""
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,13 @@ from msn_backend.bench import pgo
 from tests.conftest import data_file
 
 
+def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """Run ``msn-backend ARGS`` in a child process, as a user would."""
+    return subprocess.run(
+        [sys.executable, "-m", "msn_backend.cli", *args], capture_output=True, text=True, timeout=300, check=check
+    )
+
+
 def test_small_grid_streamed_matches_batch_lm(cfg, tmp_path):
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
     result = pgo.run(path, cfg, run_dir=tmp_path / "run", baseline=False)
@@ -24,13 +31,7 @@ def test_bench_cli_prints_json_last(tmp_path, kernel):
     path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text(f"graph:\n  loop_kernel: {kernel}\n")
-    out = subprocess.run(
-        [sys.executable, "-m", "msn_backend.cli", "bench", "pgo", str(path), "--json", "--config", str(cfg_file)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
+    out = cli("bench", "pgo", str(path), "--json", "--config", str(cfg_file))
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for key in [
         "benchmark",
@@ -57,25 +58,14 @@ def test_bench_cli_prints_json_last(tmp_path, kernel):
 def test_cli_rejects_bad_config(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("graph:\n  kernal: huber\n")
-    out = subprocess.run(
-        [sys.executable, "-m", "msn_backend.cli", "config", "--config", str(bad)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = cli("config", "--config", str(bad), check=False)
     assert out.returncode == 2 and "graph.kernal" in out.stderr
 
 
 def test_demo_runs_the_service_end_to_end(tmp_path):
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
     run = tmp_path / "demo"
-    out = subprocess.run(
-        [sys.executable, "-m", "msn_backend.cli", "demo", "--dataset", str(path), "--run-dir", str(run)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
+    out = cli("demo", "--dataset", str(path), "--run-dir", str(run))
     assert "125 poses, 298 factors" in out.stdout and "all acknowledged: True" in out.stdout
     ratio = float(out.stdout.split("error ratio")[1].split()[0])
     assert ratio <= 1.001
@@ -84,13 +74,7 @@ def test_demo_runs_the_service_end_to_end(tmp_path):
 
 def test_bench_transport_json(tmp_path):
     path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
-    out = subprocess.run(
-        [sys.executable, "-m", "msn_backend.cli", "bench", "transport", str(path), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
+    out = cli("bench", "transport", str(path), "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for key in [
         "e2e_p50_ms",

@@ -39,8 +39,8 @@ def feed(backend: Backend, batches: list[list[tuple[str, bytes]]], progress: Pro
             progress(n + 1, len(batches))
 
 
-def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[float, float, gtsam.Values]:
-    """A bare ``gtsam.ISAM2`` loop (default parameters) over the same stream; returns (seconds, error, values)."""
+def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[float, float]:
+    """A bare ``gtsam.ISAM2`` loop (default parameters) over the same stream; returns (seconds, final error)."""
     decoded = [[schema.decode(raw, t) for t, raw in batch] for batch in batches]
     g = cfg.graph
     prior_noise = gtsam.noiseModel.Diagonal.Sigmas([g.prior_sigma_rot] * 3 + [g.prior_sigma_trans] * 3)
@@ -67,7 +67,7 @@ def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[floa
         graph_all.push_back(graph)
     estimate = isam.calculateEstimate()
     seconds = time.perf_counter() - t0
-    return seconds, graph_all.error(estimate), estimate
+    return seconds, graph_all.error(estimate)
 
 
 def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int]) -> gtsam.Values:
@@ -98,7 +98,7 @@ def run(
     out: dict = {"benchmark": "pgo", "dataset": path.name}
 
     if baseline:
-        raw_s, raw_err, _ = raw_isam2(batches, cfg)
+        raw_s, raw_err = raw_isam2(batches, cfg)
         out["raw_isam2_total_s"] = raw_s
         out["raw_isam2_error"] = raw_err
 

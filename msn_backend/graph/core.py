@@ -84,9 +84,6 @@ class GraphCore:
         """Active records in insertion order."""
         return list(self._records.values())
 
-    def record(self, record_id: int) -> FactorRecord:
-        return self._records[record_id]
-
     def has_key(self, key: int) -> bool:
         return self._isam.valueExists(key)
 
@@ -99,19 +96,10 @@ class GraphCore:
     def keys(self) -> list[int]:
         return [int(k) for k in self._keys]
 
-    def graph(self) -> gtsam.NonlinearFactorGraph:
-        g = gtsam.NonlinearFactorGraph()
-        for r in self._records.values():
-            g.add(to_gtsam(r))
-        return g
-
     def error(self, values: gtsam.Values | None = None) -> float:
         """GTSAM error (0.5 * sum of squared whitened residuals, robust loss where set) of the active graph."""
         # iSAM2's own factor graph holds exactly the active records (removed slots are null and skipped).
         return self._isam.getFactorsUnsafe().error(self.estimate() if values is None else values)
-
-    def marginal_covariance(self, key: int) -> np.ndarray:
-        return np.asarray(self._isam.marginalCovariance(key))
 
     # -- updates ------------------------------------------------------------------------------------------
 

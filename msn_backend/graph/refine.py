@@ -61,10 +61,6 @@ class RefineOutcome:
     error: str = ""
 
 
-def values_to_arrays(values: gtsam.Values) -> tuple[list[int], np.ndarray]:
-    return pose_rows(values)
-
-
 def arrays_to_values(keys: list[int], poses: np.ndarray) -> gtsam.Values:
     v = gtsam.Values()
     for k, row in zip(keys, poses, strict=True):
@@ -126,7 +122,7 @@ def refine(
 
 
 def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
-    keys, poses = values_to_arrays(out.values) if out.values is not None else ([], np.zeros((0, 7)))
+    keys, poses = pose_rows(out.values) if out.values is not None else ([], np.zeros((0, 7)))
     return RefineReply(
         request_id=request_id,
         keys=keys,
@@ -192,7 +188,7 @@ class RefinementWorker:
             raise RuntimeError("a refinement is already running")
         if not self._proc.is_alive():
             raise RuntimeError(f"refinement worker died (exit code {self._proc.exitcode})")
-        keys, poses = values_to_arrays(initial)
+        keys, poses = pose_rows(initial)
         req = RefineRequest(
             request_id=self._next_id,
             records=records,
