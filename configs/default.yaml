@@ -43,6 +43,10 @@ refinement:
   relative_error_tol: 1.0e-07
   # At most one refinement is started per this many seconds.
   min_interval_s: 2.0
+  # A refinement that improves nothing multiplies the wait before the next by this (one applied resets it).
+  backoff: 2.0
+  # Upper bound of the backed-off wait between background refinements.
+  max_interval_s: 60.0
   # Loop closures that must arrive before another refinement is triggered.
   min_new_loops: 1
   # Apply a refinement only if it lowers the graph error by at least this relative amount.

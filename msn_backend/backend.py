@@ -135,6 +135,7 @@ class Backend:
         self._robot_links: set[tuple[str, str]] = set()
         self._replaying = False
         self._last_refine_start = -np.inf
+        self._refine_interval_s = cfg.refinement.min_interval_s
         self._worker: RefinementWorker | None = None
         if workers and cfg.refinement.enabled:
             self._worker = RefinementWorker(cfg.refinement)
@@ -209,20 +210,16 @@ class Backend:
         rc = self.cfg.refinement
         final = rc.enabled and rc.on_shutdown and bool(self.core.records)
         if self._worker is not None:
+            # The final refinement supersedes one in flight. It runs here: nothing waits for the incremental
+            # path any more, and a short session need not wait for the worker process to boot.
             try:
-                if self._worker.busy:
+                if self._worker.busy and not final:
                     self._handle_reply(self._worker.poll(timeout=None))
-                if final:
-                    self._start_refinement(rc.final_initialization)
-                    self._handle_reply(self._worker.poll(timeout=None))
-                    final = False
             except RuntimeError as exc:
-                self._worker_failed(exc)
-            else:
-                self._worker.close()
-                self._worker = None
+                log.error("refinement worker failed: %s", exc)
+            self._worker.close(cancel=True)
+            self._worker = None
         if final:
-            # No worker process (disabled or dead): the session is ending, so solve in-process.
             out = refine(
                 self.core.records,
                 self.core.estimate(),
@@ -367,6 +364,9 @@ class Backend:
         values: dict[int, gtsam.Pose3] = {}
         core = self.core
 
+        def known(k: int) -> bool:
+            return k in values or core.has_key(k)
+
         def value(k: int) -> gtsam.Pose3 | None:
             if k in values:
                 return values[k]
@@ -380,20 +380,25 @@ class Backend:
             still: list[FactorRecord] = []
             for r in waiting:
                 if not r.is_between:
-                    if value(r.keys[0]) is None:
+                    if not known(r.keys[0]):
                         values[r.keys[0]] = pose3_from_msg(r.measurement)
                     ready.append(r)
                     progress = True
                     continue
-                va, vb = value(r.keys[0]), value(r.keys[1])
+                ka, kb = r.keys
+                if known(ka) and known(kb):
+                    ready.append(r)  # both ends known (a loop closure): no estimate needed
+                    progress = True
+                    continue
+                va, vb = value(ka), value(kb)
                 if va is None and vb is None:
                     still.append(r)
                     continue
                 T = pose3_from_msg(r.measurement)
                 if vb is None:
-                    values[r.keys[1]] = va.compose(T)
-                elif va is None:
-                    values[r.keys[0]] = vb.compose(T.inverse())
+                    values[kb] = va.compose(T)
+                else:
+                    values[ka] = vb.compose(T.inverse())
                 ready.append(r)
                 progress = True
             waiting = still
@@ -484,7 +489,7 @@ class Backend:
             if (
                 not self._worker.busy
                 and self.stats.loops_since_refinement >= rc.min_new_loops
-                and time.perf_counter() - self._last_refine_start >= rc.min_interval_s
+                and time.perf_counter() - self._last_refine_start >= self._refine_interval_s
             ):
                 self._start_refinement()
         except RuntimeError as exc:
@@ -516,12 +521,14 @@ class Backend:
             "batch_final_error": reply.final_error,
         }
         if reply.error:
+            self._back_off(applied=False)
             self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **reply.attempts, **numbers)
             return
         candidate = self._merged(arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)))
         current = self.core.error()
         proposed = self.core.error(candidate)
         applied = proposed < current * (1.0 - self.cfg.refinement.min_improvement)
+        self._back_off(applied)
         if applied:
             if self.journal is not None:
                 self.journal.append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
@@ -537,6 +544,13 @@ class Backend:
             applied=int(applied),
             **numbers,
         )
+
+    def _back_off(self, applied: bool) -> None:
+        """iSAM2 usually tracks the optimum: wait longer while refinements find nothing, so the worker does
+        not take a core from the incremental path for nothing; an applied one resets the wait."""
+        rc = self.cfg.refinement
+        grown = min(self._refine_interval_s * rc.backoff, rc.max_interval_s)
+        self._refine_interval_s = rc.min_interval_s if applied else max(grown, rc.min_interval_s)
 
     def _merged(self, refined: gtsam.Values) -> gtsam.Values:
         """Refined poses, plus the current estimate for keys that entered the graph while it ran."""

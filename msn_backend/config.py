@@ -90,6 +90,10 @@ class RefinementConfig:
     max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
     relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")
     min_interval_s: float = doc(2.0, "At most one refinement is started per this many seconds.")
+    backoff: float = doc(
+        2.0, "A refinement that improves nothing multiplies the wait before the next by this (one applied resets it)."
+    )
+    max_interval_s: float = doc(60.0, "Upper bound of the backed-off wait between background refinements.")
     min_new_loops: int = doc(1, "Loop closures that must arrive before another refinement is triggered.")
     min_improvement: float = doc(
         1e-4, "Apply a refinement only if it lowers the graph error by at least this relative amount."

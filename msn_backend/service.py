@@ -44,6 +44,7 @@ class GraphNode:
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
         self._acked: dict[str, int] = {}
+        self._published_version = 0  # graph version of the last PoseUpdate (after --resume: all poses once)
         self._started = time.time()
         self.backend.on_event = self._publish_event
         self._session = session
@@ -71,6 +72,7 @@ class GraphNode:
                 pass
             inbound.undeclare()
             summary = self.backend.close()
+            self._publish_poses()  # the final refinement
             self._publish_acks(force=True)
             print(f"msn-backend stopped: {json.dumps(summary)}", flush=True)
             token.undeclare()
@@ -93,10 +95,10 @@ class GraphNode:
         for s in samples:
             self._ingest(s)
         if samples:
-            result = self.backend.commit(housekeeping=False)
-            if result is not None:
-                self._publish_poses(result.version, result.changed_keys, result.new_keys)
+            self.backend.commit(housekeeping=False)
+            self._publish_poses()
         self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
+        self._publish_poses()  # what an applied refinement moved
         self._publish_acks()
         busy = bool(samples)
         if samples_only:
@@ -161,15 +163,18 @@ class GraphNode:
             log.warning("%s: %s", ev.kind.value, ev.message)
         self._put(self.keys.out(ev.robot or "backend", "events"), ev)
 
-    def _publish_poses(self, version: int, changed_keys: list[int], new_keys: list[int]) -> None:
-        """New poses first, in a small message (a tracker waits for exactly those), then everything else
-        that moved; both carry the same graph version."""
-        if new_keys:
-            self._publish_pose_rows(version, new_keys)
-        fresh = set(new_keys)
-        moved = [k for k in changed_keys if k not in fresh]
-        if moved:
-            self._publish_pose_rows(version, moved)
+    def _publish_poses(self) -> None:
+        """What changed since the last publish: new poses first, in a small message (a tracker waits for
+        exactly those), then everything else that moved; both carry the same graph version."""
+        core = self.backend.core
+        if core.version == self._published_version:
+            return
+        self._published_version = core.version
+        changes = core.changes()
+        if changes.new:
+            self._publish_pose_rows(changes.version, changes.new)
+        if changes.moved:
+            self._publish_pose_rows(changes.version, changes.moved)
 
     def _publish_pose_rows(self, version: int, keys: list[int]) -> None:
         kinds, robots, indices = self.backend.keys.split(keys)

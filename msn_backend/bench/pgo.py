@@ -12,7 +12,8 @@ from pathlib import Path
 
 import gtsam
 
-from factors.builders import gaussian_noise, pose3_from_msg
+from factors.builders import gaussian_noise, pose3_from_msg, robust_estimator
+from factors.records import RobustKernelKind
 from frontends.posegraph import plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
@@ -40,10 +41,21 @@ def feed(backend: Backend, batches: list[list[tuple[str, bytes]]], progress: Pro
 
 
 def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[float, float]:
-    """A bare ``gtsam.ISAM2`` loop (default parameters) over the same stream; returns (seconds, final error)."""
+    """A bare ``gtsam.ISAM2`` loop (default parameters) over the same stream; returns (seconds, final error).
+
+    It builds the same factors as the backend, the configured robust kernel on loop closures included, so the
+    ratio measures the backend's machinery and not the price of a different measurement model.
+    """
     decoded = [[schema.decode(raw, t) for t, raw in batch] for batch in batches]
     g = cfg.graph
     prior_noise = gtsam.noiseModel.Diagonal.Sigmas([g.prior_sigma_rot] * 3 + [g.prior_sigma_trans] * 3)
+
+    def loop_noise(covariance):
+        base = gaussian_noise(covariance)
+        if g.loop_kernel is RobustKernelKind.NONE:
+            return base
+        return gtsam.noiseModel.Robust.Create(robust_estimator(g.loop_kernel, g.loop_kernel_param), base)
+
     t0 = time.perf_counter()
     isam = gtsam.ISAM2()
     graph_all = gtsam.NonlinearFactorGraph()
@@ -57,7 +69,8 @@ def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[floa
             values.insert(new_key, pose3_from_msg(kf.T_world_cam))
         for m in batch[1:]:
             T = pose3_from_msg(m.T_from_to)
-            graph.add(gtsam.BetweenFactorPose3(m.from_id, m.to_id, T, gaussian_noise(m.covariance)))
+            noise = gaussian_noise(m.covariance) if m.kind == schema.RelativeKind.ODOMETRY else loop_noise(m.covariance)
+            graph.add(gtsam.BetweenFactorPose3(m.from_id, m.to_id, T, noise))
             if m.kind == schema.RelativeKind.ODOMETRY:
                 if m.to_id == new_key:
                     values.insert(new_key, isam.calculateEstimatePose3(m.from_id).compose(T))
@@ -97,9 +110,10 @@ def run(
     batches = encoded_stream(path, cfg)
     out: dict = {"benchmark": "pgo", "dataset": path.name}
 
-    if baseline:
+    raw_runs: list[float] = []
+    if baseline:  # once before and once after the backend, so a machine that drifts in speed hurts neither side
         raw_s, raw_err = raw_isam2(batches, cfg)
-        out["raw_isam2_total_s"] = raw_s
+        raw_runs.append(raw_s)
         out["raw_isam2_error"] = raw_err
 
     with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
@@ -143,6 +157,9 @@ def run(
         loop_kernel=cfg.graph.loop_kernel.value,
     )
     if baseline:
+        raw_runs.append(raw_isam2(batches, cfg)[0])
+        out["raw_isam2_runs_s"] = raw_runs
+        out["raw_isam2_total_s"] = sum(raw_runs) / len(raw_runs)
         out["overhead_ratio"] = out["total_s"] / out["raw_isam2_total_s"]
         out["stream_overhead_ratio"] = out["stream_s"] / out["raw_isam2_total_s"]
     if run_dir is not None:

@@ -34,14 +34,24 @@ class GraphCoreError(RuntimeError):
 @dataclass
 class UpdateResult:
     version: int
-    changed_keys: list[int]
     added_records: list[int]
     removed_records: list[int]
     duration_s: float
     recoveries: list[int] = field(default_factory=list)
     """Keys near which an indeterminant system was damped during this update."""
     new_keys: list[int] = field(default_factory=list)
-    """Keys that entered the graph with this update (also in ``changed_keys``)."""
+    """Keys that entered the graph with this update."""
+
+
+@dataclass
+class Changes:
+    """What moved since the previous :meth:`GraphCore.changes` call."""
+
+    version: int
+    moved: list[int]
+    """Keys already reported before whose estimate moved more than ``change_tolerance`` (a superset)."""
+    new: list[int]
+    """Keys that entered the graph since the previous call."""
 
 
 def isam2_params(cfg: GraphConfig) -> gtsam.ISAM2Params:
@@ -69,10 +79,12 @@ class GraphCore:
         self._records: dict[int, FactorRecord] = {}
         self._slot: dict[int, int] = {}  # record id -> iSAM2 factor index
         self._isam = gtsam.ISAM2(isam2_params(cfg))
-        # Sorted keys of the graph and iSAM2's delta after the last update, in the same block order, so that
-        # changed keys come from one vector diff instead of an O(n) estimate copy per update.
-        self._keys = np.zeros(0, dtype=np.uint64)
-        self._delta = np.zeros(0)
+        self._keys = np.zeros(0, dtype=np.uint64)  # sorted keys of the graph (iSAM2's delta block order)
+        # Keys and iSAM2 delta at the previous changes() call: one vector diff finds what moved since, so
+        # updates nobody publishes cost nothing, and a burst of updates costs one diff.
+        self._mark_keys = np.zeros(0, dtype=np.uint64)
+        self._mark_delta = np.zeros((0, 6))
+        self._rebuilt_since_mark = False
         self._next_damping_id = -1  # damping records use negative ids, apart from input records
         self.removed: list[FactorRecord] = []
         self.recoveries = 0
@@ -139,17 +151,15 @@ class GraphCore:
                 self._records[r.id] = r
             self._drop(remove)
             recoveries = self._recover(key, before)
-            changed = self._changed_from_estimates(before)
         else:
             for r, slot in zip(new_records, result.getNewFactorsIndices(), strict=True):
                 self._records[r.id] = r
                 self._slot[r.id] = slot
             self._drop(remove)
-            changed = self._changed_from_delta(new_values)
+        self._add_keys(new_values)
         self.version += 1
         return UpdateResult(
             version=self.version,
-            changed_keys=changed,
             added_records=[r.id for r in new_records],
             removed_records=remove,
             duration_s=time.perf_counter() - t0,
@@ -170,6 +180,7 @@ class GraphCore:
         isam = gtsam.ISAM2(isam2_params(self.cfg))
         result = isam.update(graph, used)
         self._isam = isam
+        self._rebuilt_since_mark = True
         self._slot = {r.id: s for r, s in zip(ordered, result.getNewFactorsIndices(), strict=True)}
 
     def reseed(self, values: gtsam.Values) -> UpdateResult:
@@ -184,7 +195,6 @@ class GraphCore:
         self.version += 1
         return UpdateResult(
             version=self.version,
-            changed_keys=self._changed_from_estimates(before),
             added_records=[],
             removed_records=[],
             duration_s=time.perf_counter() - t0,
@@ -233,39 +243,33 @@ class GraphCore:
                 key = nxt
         raise GraphCoreError(f"graph stays indeterminant after damping keys {damped}")
 
-    def _changed_from_delta(self, new_values: dict[int, gtsam.Pose3]) -> list[int]:
-        """Keys whose iSAM2 delta moved (every estimate change shows up there), plus new keys.
-
-        A relinearized key gets a reset delta, so it is reported too (a harmless over-report).
-        """
-        old_keys, old_delta = self._keys, self._delta
-        if new_values:
-            added = np.array(sorted(new_values), dtype=np.uint64)
-            appended = old_keys.size == 0 or added[0] > old_keys[-1]  # the common case: ids grow
-            keys = np.concatenate([old_keys, added]) if appended else np.union1d(old_keys, added)
+    def _add_keys(self, new_values: dict[int, gtsam.Pose3]) -> None:
+        if not new_values:
+            return
+        added = np.array(sorted(new_values), dtype=np.uint64)
+        if self._keys.size == 0 or added[0] > self._keys[-1]:  # the common case: ids grow
+            self._keys = np.concatenate([self._keys, added])
         else:
-            added = np.zeros(0, dtype=np.uint64)
-            keys = old_keys
+            self._keys = np.union1d(self._keys, added)
+
+    def changes(self) -> Changes:
+        """Keys that moved or entered the graph since the previous call (the publisher's view).
+
+        Every estimate change shows up in iSAM2's delta, so one diff against the delta of the previous call
+        finds them; a relinearized key gets a reset delta and is reported too (a harmless over-report). After a
+        rebuild (recovery, refinement) the linearization point is new and every known key is reported.
+        """
+        keys = self._keys
         delta = np.asarray(self._isam.getDelta().vector()).reshape(-1, 6)
         if delta.shape[0] != keys.size:
             raise GraphCoreError(f"delta has {delta.shape[0]} blocks for {keys.size} keys (non-Pose3 variable?)")
-        self._keys, self._delta = keys, delta
-        rows_old = np.searchsorted(keys, old_keys)
-        moved = np.abs(delta[rows_old] - old_delta.reshape(-1, 6)).max(axis=1, initial=0.0) > self.cfg.change_tolerance
-        return old_keys[moved].tolist() + added.tolist()
-
-    def _changed_from_estimates(self, before: gtsam.Values) -> list[int]:
-        """Full comparison, for the rare paths that replace iSAM2 (recovery, re-seeding)."""
-        after = self.estimate()
-        self._keys = np.array(after.keys(), dtype=np.uint64)
-        self._delta = np.asarray(self._isam.getDelta().vector()).reshape(-1, 6)
-        mat_after = gtsam.utilities.extractPose3(after)
-        keys_before = np.array(before.keys(), dtype=np.uint64)
-        if keys_before.size == 0:
-            return self.keys()
-        mat_before = gtsam.utilities.extractPose3(before)
-        idx = np.minimum(np.searchsorted(keys_before, self._keys), keys_before.size - 1)
-        known = keys_before[idx] == self._keys
-        diff = np.full(self._keys.size, np.inf)
-        diff[known] = np.abs(mat_after[known] - mat_before[idx[known]]).max(axis=1)
-        return [int(k) for k in self._keys[diff > self.cfg.change_tolerance]]
+        old = self._mark_keys
+        rows_old = np.searchsorted(keys, old)
+        if self._rebuilt_since_mark:
+            moved = old
+        else:
+            moved = old[np.abs(delta[rows_old] - self._mark_delta).max(axis=1, initial=0.0) > self.cfg.change_tolerance]
+        is_new = np.ones(keys.size, dtype=bool)
+        is_new[rows_old] = False
+        self._mark_keys, self._mark_delta, self._rebuilt_since_mark = keys, delta, False
+        return Changes(self.version, moved.tolist(), keys[is_new].tolist())

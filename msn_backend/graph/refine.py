@@ -11,6 +11,7 @@ import multiprocessing as mp
 import queue
 import signal
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import gtsam
@@ -164,6 +165,12 @@ def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
         replies.put(_ENC.encode(reply))
 
 
+def _kill(proc: mp.process.BaseProcess) -> None:
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout=5)
+
+
 class RefinementWorker:
     """One batch solve at a time in a spawned process; :meth:`poll` never blocks."""
 
@@ -174,6 +181,9 @@ class RefinementWorker:
         self._replies: mp.Queue = ctx.Queue()
         self._proc = ctx.Process(target=_serve, args=(self._requests, self._replies), daemon=True, name="msn-refine")
         self._proc.start()
+        # The worker ignores SIGTERM (the parent shuts it down in order), so multiprocessing's exit handler
+        # could not stop it: make sure an owner that never called close() still exits.
+        weakref.finalize(self, _kill, self._proc)
         self._next_id = 1
         self.in_flight: int | None = None
         self.started_at = 0.0
@@ -228,7 +238,11 @@ class RefinementWorker:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def close(self) -> None:
+    def close(self, cancel: bool = False) -> None:
+        """Stop the worker after the solve in flight, or at once with ``cancel``."""
+        if cancel and self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=5)
         if not self._proc.is_alive():
             # Nobody reads the pipe any more: do not let interpreter exit wait on the feeder thread.
             self._requests.cancel_join_thread()

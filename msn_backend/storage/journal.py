@@ -134,6 +134,7 @@ class Journal:
             self._fd = _fd
         self._syncer: ThreadPoolExecutor | None = None
         self._inflight: Future | None = None
+        self._buffer = bytearray()  # frames not yet written (commit policy: one write per group commit)
         self.appended = 0
         """Entries appended by this writer."""
         self.durable = 0
@@ -169,17 +170,28 @@ class Journal:
         return cls(path, fsync, min_interval_s=min_interval_s, _fd=fd), contents
 
     def append(self, entry: Entry) -> None:
-        os.write(self._fd, encode_frame(entry))
         self.appended += 1
+        if self.policy is FsyncPolicy.COMMIT:  # nothing is acknowledged before the next sync: buffer until then
+            self._buffer += encode_frame(entry)
+            return
+        os.write(self._fd, encode_frame(entry))
         if self.policy is FsyncPolicy.ALWAYS:
             os.fsync(self._fd)
-        if self.policy is not FsyncPolicy.COMMIT:
-            self.durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
+        self.durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
+
+    def flush(self) -> None:
+        """Hand buffered frames to the OS (they survive a killed process, not a power cut)."""
+        if self._buffer:
+            data, self._buffer = bytes(self._buffer), bytearray()
+            written = 0
+            while written < len(data):
+                written += os.write(self._fd, data[written:])
 
     def sync(self) -> None:
         """Block until everything appended so far is durable."""
         if self._inflight is not None:
             self._inflight.result()
+        self.flush()
         if self.durable < self.appended:
             target = self.appended
             os.fdatasync(self._fd)
@@ -197,6 +209,7 @@ class Journal:
         if now - self._last_sync_start < self.min_interval_s:
             return
         self._last_sync_start = now
+        self.flush()
         if self._syncer is None:
             self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-sync")
         target = self.appended

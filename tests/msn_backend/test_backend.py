@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from evo.tools import file_interface
 
+from factors.builders import pose_rows
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected, SubmitStatus
 from msn_backend.bench.pgo import encoded_stream, feed
@@ -158,3 +159,29 @@ def test_reuse_detection_memory_is_bounded(cfg, monkeypatch):
         b.submit(kf(38, 99, x=9.0))  # inside the window: still compared
     assert b.submit(kf(2, 77)) is SubmitStatus.DUPLICATE  # long acknowledged: a plain duplicate
     b.close()
+
+
+def test_refinement_backs_off_while_it_finds_nothing(cfg):
+    from msn_backend.config import Initialization
+    from msn_backend.graph.refine import arrays_to_values, refine, reply_from_outcome
+
+    cfg.refinement.min_interval_s, cfg.refinement.backoff, cfg.refinement.max_interval_s = 1.0, 2.0, 3.0
+    backend = Backend.create(cfg, None, workers=False)
+    feed(backend, encoded_stream(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"), cfg))
+
+    def refine_now():
+        out = refine(backend.core.records, backend.core.estimate(), Initialization.ESTIMATE, 100, 1e-9)
+        backend._handle_reply(reply_from_outcome(out))
+
+    refine_now()  # iSAM2 ends a little above the batch optimum here: this one is applied
+    applied = backend.stats.refinements_applied
+    assert applied == 1 and backend._refine_interval_s == 1.0
+    refine_now()  # converged: nothing to apply
+    assert backend.stats.refinements_applied == applied and backend._refine_interval_s == 2.0
+    refine_now()
+    assert backend._refine_interval_s == 3.0  # capped
+    keys, rows = pose_rows(backend.core.estimate())
+    rows[:, :3] += np.random.default_rng(0).normal(0.0, 0.2, (len(keys), 3))
+    backend.core.reseed(arrays_to_values(keys, rows))  # knock the estimate off the optimum
+    refine_now()
+    assert backend.stats.refinements_applied == applied + 1 and backend._refine_interval_s == 1.0

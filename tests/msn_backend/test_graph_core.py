@@ -26,27 +26,50 @@ def chain_records(n: int, step=(1.0, 0.0, 0.0)):
     return recs, values
 
 
-def test_changed_keys_cover_every_moved_estimate(cfg):
+def moved_between(before: gtsam.Values, after: gtsam.Values, tol: float) -> set[int]:
+    return {k for k in before.keys() if np.abs(before.atPose3(k).matrix() - after.atPose3(k).matrix()).max() > tol}
+
+
+@pytest.mark.parametrize("poll_every", [1, 3])
+def test_changes_cover_every_moved_estimate(cfg, poll_every):
     recs, values = chain_records(30)
     core = GraphCore(cfg.graph)
     core.update(recs[:2], {0: values[0], 1: values[1]})
+    first = core.changes()
+    assert first.new == [0, 1] and first.moved == []
+    before = core.estimate()
     for i in range(2, 30):
-        before = core.estimate()
         new = [recs[i]]
         if i % 7 == 0:  # a loop closure that disagrees with odometry moves many poses
             wrong = gtsam.Pose3(gtsam.Rot3(), np.array([0.5, 0.3, 0.0])).compose(values[i].between(values[0]))
             new.append(between_record(100 + i, FactorKind.LOOP, i, 0, msg_from_pose3(wrong), COV))
-        result = core.update(new, {i: core.pose(i - 1).compose(values[i - 1].between(values[i]))})
-        after = core.estimate()
-        moved = {
-            k
-            for k in before.keys()
-            if np.abs(before.atPose3(k).matrix() - after.atPose3(k).matrix()).max() > cfg.graph.change_tolerance
-        }
-        assert moved <= set(result.changed_keys), f"update {i} missed {moved - set(result.changed_keys)}"
-        assert i in result.changed_keys
-        if i % 7 == 0:
-            assert len(result.changed_keys) > i // 2
+        core.update(new, {i: core.pose(i - 1).compose(values[i - 1].between(values[i]))})
+        if i % poll_every:
+            continue
+        changes = core.changes()
+        moved = moved_between(before, core.estimate(), cfg.graph.change_tolerance)
+        assert moved <= set(changes.moved), f"update {i} missed {moved - set(changes.moved)}"
+        assert i in changes.new and not set(changes.new) & set(before.keys())
+        assert set(changes.moved) <= set(before.keys())
+        if i % 7 == 0 and poll_every == 1:
+            assert len(changes.moved) > i // 2
+        before = core.estimate()
+
+
+def test_changes_after_reseed_report_what_moved(cfg):
+    recs, values = chain_records(10)
+    core = GraphCore(cfg.graph)
+    core.update(recs, values)
+    core.changes()
+    shifted = gtsam.Values()
+    for k in range(10):
+        shifted.insert(k, core.pose(k).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, 0.01 * k]))))
+    before = core.estimate()
+    core.reseed(shifted)
+    changes = core.changes()
+    assert moved_between(before, core.estimate(), cfg.graph.change_tolerance) <= set(changes.moved)
+    assert changes.new == []
+    assert core.changes().moved == []  # nothing moved since
 
 
 def test_graph_rebuilt_from_records_equals_live(cfg):
