@@ -65,7 +65,7 @@ storage:
   snapshots_kept: 2
   # Inbound payloads larger than this are rejected.
   max_message_bytes: 67108864
-# Loop-closure detection thresholds.
+# Loop closure: place recognition, verification, outlier rejection.
 loops:
   # Cosine similarity a place-recognition candidate needs (paper: tau_co).
   tau_co: 0.75
@@ -73,6 +73,40 @@ loops:
   top_k: 5
   # Most recent own keyframes excluded from place recognition.
   temporal_gap: 30
+  # Lowe ratio test on local descriptor matches (best / second best distance).
+  match_ratio: 0.8
+  # Putative descriptor matches needed before RANSAC runs.
+  min_matches: 12
+  # RANSAC hypotheses per candidate (3D-3D and PnP).
+  ransac_iterations: 300
+  # 3D-3D inlier distance at zero range (m); grows with ransac_inlier_rel.
+  ransac_inlier_m: 0.3
+  # 3D-3D inlier distance added per metre of point range.
+  ransac_inlier_rel: 0.02
+  # PnP inlier reprojection error (px).
+  pnp_inlier_px: 3.0
+  # Inliers a verified loop needs.
+  min_inliers: 15
+  # Inliers / putative matches a verified loop needs.
+  min_inlier_ratio: 0.3
+  # Gate each loop against the current estimate and its marginal covariance.
+  mahalanobis: true
+  # Chi-square (6 DoF) quantile of the Mahalanobis gate.
+  mahalanobis_p: 0.999
+  # Pairwise consistency (PCM): accept loops only in a mutually consistent group.
+  pcm: true
+  # Chi-square (6 DoF) quantile of the pairwise consistency test.
+  pcm_p: 0.99
+  # Mutually consistent loops needed before a group is accepted.
+  pcm_min_group: 3
+  # Keyframes along either trajectory within which two loops are compared.
+  pcm_window: 20
+  # Relative odometry drift (sigma per metre travelled) between two loops.
+  pcm_drift_sigma: 0.02
+  # After an update, remove the newest loops if the graph error jumps.
+  post_check: true
+  # Mean whitened squared residual of the newest loops above which they are removed.
+  post_check_chi2: 30.0
 # Front-end tracking thresholds.
 tracking:
   # Mean optical flow (px) that makes a new keyframe (paper: tau_flow).

@@ -117,6 +117,27 @@ class LoopConfig:
     tau_co: float = doc(0.75, "Cosine similarity a place-recognition candidate needs (paper: tau_co).")
     top_k: int = doc(5, "Candidates taken from the descriptor index per keyframe.")
     temporal_gap: int = doc(30, "Most recent own keyframes excluded from place recognition.")
+    # Geometric verification (msn_backend.loops.verify)
+    match_ratio: float = doc(0.8, "Lowe ratio test on local descriptor matches (best / second best distance).")
+    min_matches: int = doc(12, "Putative descriptor matches needed before RANSAC runs.")
+    ransac_iterations: int = doc(300, "RANSAC hypotheses per candidate (3D-3D and PnP).")
+    ransac_inlier_m: float = doc(0.3, "3D-3D inlier distance at zero range (m); grows with ransac_inlier_rel.")
+    ransac_inlier_rel: float = doc(0.02, "3D-3D inlier distance added per metre of point range.")
+    pnp_inlier_px: float = doc(3.0, "PnP inlier reprojection error (px).")
+    min_inliers: int = doc(15, "Inliers a verified loop needs.")
+    min_inlier_ratio: float = doc(0.3, "Inliers / putative matches a verified loop needs.")
+    # Layered outlier rejection (msn_backend.loops.gates)
+    mahalanobis: bool = doc(True, "Gate each loop against the current estimate and its marginal covariance.")
+    mahalanobis_p: float = doc(0.999, "Chi-square (6 DoF) quantile of the Mahalanobis gate.")
+    pcm: bool = doc(True, "Pairwise consistency (PCM): accept loops only in a mutually consistent group.")
+    pcm_p: float = doc(0.99, "Chi-square (6 DoF) quantile of the pairwise consistency test.")
+    pcm_min_group: int = doc(3, "Mutually consistent loops needed before a group is accepted.")
+    pcm_window: int = doc(20, "Keyframes along either trajectory within which two loops are compared.")
+    pcm_drift_sigma: float = doc(0.02, "Relative odometry drift (sigma per metre travelled) between two loops.")
+    post_check: bool = doc(True, "After an update, remove the newest loops if the graph error jumps.")
+    post_check_chi2: float = doc(
+        30.0, "Mean whitened squared residual of the newest loops above which they are removed."
+    )
 
 
 @dataclass
@@ -148,7 +169,7 @@ class Config:
     graph: GraphConfig = section(GraphConfig, "Factor graph and iSAM2.")
     refinement: RefinementConfig = section(RefinementConfig, "Local-to-global batch refinement.")
     storage: StorageConfig = section(StorageConfig, "Journal, snapshots and session directory.")
-    loops: LoopConfig = section(LoopConfig, "Loop-closure detection thresholds.")
+    loops: LoopConfig = section(LoopConfig, "Loop closure: place recognition, verification, outlier rejection.")
     tracking: TrackingConfig = section(TrackingConfig, "Front-end tracking thresholds.")
     submaps: SubmapConfig = section(SubmapConfig, "Neural submap allocation and distillation.")
     zenoh: ZenohConfig = section(ZenohConfig, "Zenoh transport (loopback only by default).")
