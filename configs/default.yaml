@@ -73,6 +73,8 @@ loops:
   top_k: 5
   # Most recent own keyframes excluded from place recognition.
   temporal_gap: 30
+  # Front-ends' RelativePose loops skip the rejection layers (robust kernel only); false gates them too.
+  trust_frontend_loops: true
   # Lowe ratio test on local descriptor matches (best / second best distance).
   match_ratio: 0.8
   # Putative descriptor matches needed before RANSAC runs.
@@ -101,12 +103,12 @@ loops:
   pcm_min_group: 3
   # Keyframes along either trajectory within which two loops are compared.
   pcm_window: 20
-  # Relative odometry drift (sigma per metre travelled) between two loops.
-  pcm_drift_sigma: 0.02
-  # After an update, remove the newest loops if the graph error jumps.
+  # After an update, remove the newest loops if the graph cannot agree with them.
   post_check: true
-  # Mean whitened squared residual of the newest loops above which they are removed.
-  post_check_chi2: 30.0
+  # Mean chi-square (6 DoF) residual of the newest loops after the update above which they are removed.
+  post_check_chi2: 100.0
+  # Extra Gauss-Newton steps (forced relinearization) the graph gets to agree before loops are removed.
+  post_check_iterations: 3
 # Front-end tracking thresholds.
 tracking:
   # Mean optical flow (px) that makes a new keyframe (paper: tau_flow).

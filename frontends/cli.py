@@ -51,6 +51,54 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0 if summary["all_acked"] else 1
 
 
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Drive a ground-truth trajectory as a simulated robot; stream its keyframes and odometry to a backend."""
+    from frontends.sim import SimConfig, Simulator, read_trajectory
+
+    try:
+        config = SimConfig(seed=args.seed, outliers=args.outliers, keyframe_distance_m=args.keyframe_distance)
+        sim = Simulator(read_trajectory(args.path, args.format), config)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    source = args.source or f"sim-{args.robot}"
+    batches = sim.batches(robot=args.robot, source=source)
+    summary = {
+        "path": args.path,
+        "robot": args.robot,
+        "source": source,
+        **sim.summary(),
+        "messages": sum(len(b) for b in batches),
+        "all_acked": None,
+    }
+    if args.dry_run:
+        print(json.dumps(summary))
+        return 0
+    from frontends.graph_stream import BackendUnavailable, stream_batches_to_backend
+
+    update, bar = progress_bar("keyframes")
+    try:
+        with bar:
+            sent = stream_batches_to_backend(
+                batches,
+                args.connect or [DEFAULT_CONNECT],
+                robot=args.robot,
+                source=source,
+                rate_hz=args.rate,
+                timeout_s=args.timeout,
+                progress=update,
+            )
+    except BackendUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    summary.update({k: sent[k] for k in ("all_acked", "acked_seq", "resent", "send_s", "total_s", "msgs_per_s")})
+    print(json.dumps(summary))
+    return 0 if summary["all_acked"] else 1
+
+
 def progress_bar(label: str):
     """A rich progress bar on stderr: (update(done, total), context manager)."""
     from rich.console import Console
@@ -88,6 +136,24 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rate", type=float, default=0.0, help="new poses per second (default: as fast as acked)")
     g.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
     g.set_defaults(func=cmd_graph)
+    s = sub.add_parser(
+        "sim",
+        help="drive a ground-truth trajectory (KITTI/TUM) as a simulated robot with features and noisy odometry",
+    )
+    s.add_argument("path", help="trajectory file")
+    s.add_argument("--format", choices=["kitti", "tum"], default="kitti", help="trajectory format (default: kitti)")
+    s.add_argument(
+        "--connect", action="append", help=f"backend endpoint, repeatable (default: {DEFAULT_CONNECT}, loopback)"
+    )
+    s.add_argument("--outliers", type=float, default=0.0, help="share of false loop candidates, 0 to 0.9")
+    s.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
+    s.add_argument("--robot", default="robot", help="robot name (default: robot)")
+    s.add_argument("--source", help="front-end id (default sim-<robot>)")
+    s.add_argument("--rate", type=float, default=0.0, help="keyframes per second (default: as fast as acked)")
+    s.add_argument("--keyframe-distance", type=float, default=2.0, help="metres travelled per keyframe (default 2)")
+    s.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
+    s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
+    s.set_defaults(func=cmd_sim)
     return p
 
 

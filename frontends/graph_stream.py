@@ -1,33 +1,34 @@
-"""Stream a pose-graph file to a running backend over Zenoh, as a robot would (``msn-frontend graph``)."""
+"""Stream messages to a running backend over Zenoh, as a robot would (``msn-frontend graph`` and ``sim``)."""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
+from msn_backend.schema import InboundMessage
 
 
 class BackendUnavailable(RuntimeError):
     pass
 
 
-def stream_to_backend(
-    path: str | Path,
+def stream_batches_to_backend(
+    batches: Sequence[Sequence[InboundMessage]],
     connect: list[str],
     *,
-    robot: str = "robot",
-    source: str | None = None,
+    robot: str,
+    source: str,
     rate_hz: float = 0.0,
     timeout_s: float = 120.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Send every pose with its odometry and loops; wait until the backend acknowledged all of it."""
-    graph = read_pose_graph(path)
-    source = source or f"graph-{robot}"
-    batches = list(stream(graph, robot=robot, source=source))
+    """Send the batches in order (``rate_hz`` batches per second, 0: as fast as acknowledged); wait for the last ack.
+
+    The messages must already carry ``source`` (the client refuses others) and increasing ``seq``.
+    """
     n_msgs = sum(len(b) for b in batches)
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
     with BackendClient(connect, robot=robot, source=source) as client:
@@ -45,10 +46,9 @@ def stream_to_backend(
         ok = client.wait_acked(timeout=timeout_s)
         total_s = time.perf_counter() - t0
         return {
-            "path": str(graph.path),
             "robot": robot,
             "source": source,
-            "poses": len(batches),
+            "batches": len(batches),
             "messages": n_msgs,
             "acked_seq": client.acked,
             "all_acked": ok,
@@ -57,3 +57,24 @@ def stream_to_backend(
             "total_s": total_s,
             "msgs_per_s": n_msgs / total_s if total_s > 0 else 0.0,
         }
+
+
+def stream_to_backend(
+    path: str | Path,
+    connect: list[str],
+    *,
+    robot: str = "robot",
+    source: str | None = None,
+    rate_hz: float = 0.0,
+    timeout_s: float = 120.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Send every pose with its odometry and loops; wait until the backend acknowledged all of it."""
+    graph = read_pose_graph(path)
+    source = source or f"graph-{robot}"
+    batches = list(stream(graph, robot=robot, source=source))
+    sent = stream_batches_to_backend(
+        batches, connect, robot=robot, source=source, rate_hz=rate_hz, timeout_s=timeout_s, progress=progress
+    )
+    poses = sent.pop("batches")
+    return {"path": str(graph.path), "robot": robot, "source": source, "poses": poses, **sent}

@@ -21,6 +21,9 @@ import gtsam
 import numpy as np
 
 from factors.builders import (
+    array_from_pose3,
+    between_record,
+    msg_from_pose3,
     pose3_from_msg,
     pose_rows,
     prior_record,
@@ -34,7 +37,19 @@ from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
 from msn_backend.graph.core import GraphCore, UpdateResult
 from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine, reply_from_outcome
-from msn_backend.schema import Event, EventKind, Keyframe, LoopCandidate, PosePrior, RelativePose, SchemaError
+from msn_backend.loops import gates
+from msn_backend.loops.closer import Loop, LoopCloser, LoopStatus
+from msn_backend.loops.verify import FeatureSet
+from msn_backend.schema import (
+    Event,
+    EventKind,
+    Keyframe,
+    LoopCandidate,
+    PosePrior,
+    RelativeKind,
+    RelativePose,
+    SchemaError,
+)
 from msn_backend.storage.journal import (
     CommitEntry,
     Journal,
@@ -42,7 +57,7 @@ from msn_backend.storage.journal import (
     MessageEntry,
     RefinementEntry,
 )
-from msn_backend.storage.session import CONFIG, KeyframeInfo, SessionDir, Snapshot
+from msn_backend.storage.session import CONFIG, KeyframeInfo, LoopAudit, SessionDir, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +121,24 @@ class Stats:
     loops_since_refinement: int = 0
 
 
+def _audit(lp: Loop) -> LoopAudit:
+    return LoopAudit(
+        loop_id=lp.loop_id,
+        source=lp.source.value,
+        robot_from=lp.robot_from,
+        id_from=lp.id_from,
+        robot_to=lp.robot_to,
+        id_to=lp.id_to,
+        status=lp.status.value,
+        layer=lp.layer.value,
+        reason=lp.reason,
+        numbers={k: float(v) for k, v in lp.numbers.items()},
+        T_from_to=array_from_pose3(lp.T_from_to).tolist() if lp.T_from_to is not None else None,
+        covariance=lp.covariance.ravel().tolist() if lp.covariance is not None else None,
+        record_id=lp.record_id,
+    )
+
+
 class Backend:
     """One session of the graph node. Use :meth:`create` or :meth:`resume`; call :meth:`close` at the end."""
 
@@ -114,6 +147,7 @@ class Backend:
         self.session = session
         self.journal = journal
         self.core = GraphCore(cfg.graph)
+        self.loops = LoopCloser(cfg.loops)
         self.keys = KeyScheme()
         self.keyframes: dict[tuple[str, int], KeyframeState] = {}
         self.seqs = SeqTracker()
@@ -134,6 +168,7 @@ class Backend:
         self._joined: set[str] = set()  # robots tied to the first robot's map (their weak prior is gone)
         self._robot_links: set[tuple[str, str]] = set()
         self._replaying = False
+        self._flush_loops = False
         self._last_refine_start = -np.inf
         self._refine_interval_s = cfg.refinement.min_interval_s
         self._worker: RefinementWorker | None = None
@@ -207,6 +242,9 @@ class Backend:
             return {}
         self._closed = True
         self.commit()
+        if self.loops.pending:
+            self._flush_loops = True  # loops waiting for the last keyframes: decide them, refuse the unsupported
+            self.commit()
         rc = self.cfg.refinement
         final = rc.enabled and rc.on_shutdown and bool(self.core.records)
         if self._worker is not None:
@@ -293,11 +331,116 @@ class Backend:
                 self._robots_with_prior.add(keyframe.robot)
         for r in records:
             self._waiting.append(r)
-            if r.kind is FactorKind.LOOP:
-                self.stats.loops_since_refinement += 1
+            if r.kind is FactorKind.ODOMETRY and isinstance(msg, RelativePose) and r.keys[0] != r.keys[1]:
+                (ra, ia), (rb, ib) = schema.endpoints(msg)
+                if ra == rb:
+                    self.loops.note_odometry(ra, ia, ib, pose3_from_msg(msg.T_from_to), np.asarray(msg.covariance))
         self._next_record_id += len(records)
+        self._propose_loops(msg, keyframe)
         self.stats.messages += 1
         return SubmitStatus.ACCEPTED
+
+    # -- loop closure -------------------------------------------------------------------------------------
+
+    def _propose_loops(self, msg: schema.InboundMessage, keyframe: KeyframeState | None) -> None:
+        """Hand loop evidence to the closer: place recognition for a keyframe, or a front-end's loop."""
+        origin = Origin(msg.source, msg.seq, type(msg).__name__, msg.robot)
+        proposed: list[Loop] = []
+        if isinstance(msg, Keyframe) and keyframe is not None:
+            descriptor = msg.descriptor.to_numpy() if msg.descriptor is not None else None
+            features = FeatureSet.from_msg(msg.features, msg.intrinsics) if msg.features is not None else None
+            proposed = self.loops.add_keyframe(
+                msg.robot, msg.id, keyframe.key, descriptor, features, origin, self.keys.pose
+            )
+        elif isinstance(msg, RelativePose) and msg.kind is RelativeKind.LOOP:
+            if self.cfg.loops.trust_frontend_loops:
+                self.stats.loops_since_refinement += 1
+                return
+            (ra, ia), (rb, ib) = schema.endpoints(msg)
+            cov = np.asarray(msg.covariance, dtype=float).reshape(6, 6)
+            ka, kb = self.keys.pose(ra, ia), self.keys.pose(rb, ib)
+            proposed = [self.loops.add_verified(ra, ia, ka, rb, ib, kb, pose3_from_msg(msg.T_from_to), cov, origin)]
+        elif isinstance(msg, LoopCandidate):
+            rb = msg.match_robot or msg.robot
+            ka, kb = self.keys.pose(msg.robot, msg.query_id), self.keys.pose(rb, msg.match_id)
+            proposed = [self.loops.add_candidate(msg.robot, msg.query_id, ka, rb, msg.match_id, kb, msg.score, origin)]
+        self._report_loops([lp for lp in proposed if lp.status is not LoopStatus.PENDING])
+
+    def _decide_loops(self, flush: bool = False) -> list[Loop]:
+        """Accepted loops of this commit (their records are queued); every decision is reported."""
+        decided = self.loops.flush(self.core) if flush else self.loops.decide(self.core)
+        accepted = [lp for lp in decided if lp.status is LoopStatus.ACCEPTED]
+        g = self.cfg.graph
+        for lp in accepted:
+            lp.record_id = self._next_record_id
+            self._next_record_id += 1
+            rec = between_record(
+                lp.record_id,
+                FactorKind.LOOP,
+                lp.key_from,
+                lp.key_to,
+                msg_from_pose3(lp.T_from_to),
+                lp.covariance,
+                g.loop_kernel,
+                g.loop_kernel_param,
+                lp.origin,
+            )
+            self._waiting.append(rec)
+            self.stats.loops_since_refinement += 1
+        self._report_loops([lp for lp in decided if lp.status is LoopStatus.REJECTED])
+        return accepted
+
+    def _post_check(self, accepted: list[Loop]) -> None:
+        """Remove this commit's loops when, after the update, the graph still cannot agree with them.
+
+        A true loop that closes a long drift leaves a modest residual once the trajectory bends to it; a false
+        one that slipped through fights the odometry and keeps a residual orders of magnitude larger.
+        """
+        if not accepted:
+            return
+
+        def residuals() -> list[float]:
+            out = []
+            for lp in accepted:
+                T_est = self.core.pose(lp.key_from).between(self.core.pose(lp.key_to))
+                out.append(gates.mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(lp.T_from_to)), lp.covariance))
+            return out
+
+        limit = self.cfg.loops.post_check_chi2
+        chi2 = residuals()
+        steps = 0
+        while self.cfg.loops.post_check and np.mean(chi2) > limit and steps < self.cfg.loops.post_check_iterations:
+            # A true loop closing a long drift needs more than one Gauss-Newton step before it agrees.
+            self.core.iterate()
+            steps += 1
+            chi2 = residuals()
+        mean = float(np.mean(chi2))
+        for lp, c in zip(accepted, chi2, strict=True):
+            lp.numbers.update(post_chi2=c, post_mean_chi2=mean, post_iterations=steps)
+        if self.cfg.loops.post_check and mean > limit:
+            reason = f"after the update the {len(accepted)} newest loops keep a mean chi2 of {mean:.1f} > {limit:g}"
+            self.core.update(remove=[lp.record_id for lp in accepted])
+            self.core.iterate(steps + 1)  # walk back from where the loops had pulled the estimate
+            self.loops.reject_after_update(accepted, reason)
+        self._report_loops(accepted)
+
+    def _report_loops(self, loops: list[Loop]) -> None:
+        for lp in loops:
+            accepted = lp.status is LoopStatus.ACCEPTED
+            self.emit(
+                EventKind.LOOP_ACCEPTED if accepted else EventKind.LOOP_REJECTED,
+                f"loop {lp.robot_from}/{lp.id_from} -> {lp.robot_to}/{lp.id_to} ({lp.source.value}) "
+                f"{'accepted' if accepted else 'rejected'} by {lp.layer.value}: {lp.reason}",
+                robot=lp.robot_from,
+                source=lp.origin.source,
+                seq=lp.origin.seq,
+                loop_id=lp.loop_id,
+                layer=lp.layer.value,
+                loop_source=lp.source.value,
+                from_id=lp.id_from,
+                to_id=lp.id_to,
+                **{k: float(v) for k, v in lp.numbers.items()},
+            )
 
     def _remember(self, source: str, seq: int, digest: int) -> None:
         digests = self._digests.setdefault(source, {})
@@ -343,13 +486,17 @@ class Backend:
             (ra, ia), (rb, ib) = schema.endpoints(msg)
             a = self._kf(msg, ra, ia, "from_id")
             b = self._kf(msg, rb, ib, "to_id")
+            if msg.kind is RelativeKind.LOOP and not self.cfg.loops.trust_frontend_loops:
+                return [], None  # the loop closer decides on it (submit -> _propose_loops)
             rec = record_from_relative(self._next_record_id, msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
             return [rec], None
         if isinstance(msg, PosePrior):
             kf = self._kf(msg, msg.robot, msg.id, "id")
             return [record_from_prior(self._next_record_id, msg, kf.key)], None
         if isinstance(msg, LoopCandidate):
-            raise InputRejected(msg, "type", "this backend does not verify raw LoopCandidates yet; send RelativePose")
+            self._kf(msg, msg.robot, msg.query_id, "query_id")
+            self._kf(msg, msg.match_robot or msg.robot, msg.match_id, "match_id")
+            return [], None
         raise InputRejected(msg, "type", f"unsupported message type {type(msg).__name__}")
 
     # -- graph updates ------------------------------------------------------------------------------------
@@ -417,11 +564,14 @@ class Backend:
         if journaling:  # group commit: the disk works while iSAM2 does
             self.journal.sync_async()
             self._ack_points.append((self.journal.appended, dict(self.seqs.contiguous)))
+        had_loops = self.loops.pending > 0
+        accepted = self._decide_loops(flush=self._flush_loops) if had_loops else []
         ready, values = self._initial_values()
         result = None
         if ready:
             ready, remove = self._join_robots(ready)
             result = self.core.update(ready, values, remove=remove)
+            self._post_check(accepted)
             for key in result.recoveries:
                 self.emit(
                     EventKind.RECOVERY,
@@ -429,9 +579,9 @@ class Backend:
                     key=key,
                 )
             self.stats.updates += 1
-            if journaling:
-                self.journal.append(CommitEntry(result.version))
-                self._journal_entries += 1
+        if journaling and (result is not None or had_loops):  # loop decisions happen at commits: replay them
+            self.journal.append(CommitEntry(self.core.version))
+            self._journal_entries += 1
         if result is not None and not self._replaying:
             self.update_latencies_s.append(time.perf_counter() - t0)
             self._pending_housekeeping = True
@@ -592,6 +742,7 @@ class Backend:
             removed=list(self.core.removed),
             keys=keys,
             poses=poses.tobytes(),
+            loops=[_audit(lp) for lp in self.loops.loops if lp.status is not LoopStatus.PENDING],
         )
 
     def write_snapshot(self) -> None:

@@ -117,6 +117,9 @@ class LoopConfig:
     tau_co: float = doc(0.75, "Cosine similarity a place-recognition candidate needs (paper: tau_co).")
     top_k: int = doc(5, "Candidates taken from the descriptor index per keyframe.")
     temporal_gap: int = doc(30, "Most recent own keyframes excluded from place recognition.")
+    trust_frontend_loops: bool = doc(
+        True, "Front-ends' RelativePose loops skip the rejection layers (robust kernel only); false gates them too."
+    )
     # Geometric verification (msn_backend.loops.verify)
     match_ratio: float = doc(0.8, "Lowe ratio test on local descriptor matches (best / second best distance).")
     min_matches: int = doc(12, "Putative descriptor matches needed before RANSAC runs.")
@@ -133,10 +136,12 @@ class LoopConfig:
     pcm_p: float = doc(0.99, "Chi-square (6 DoF) quantile of the pairwise consistency test.")
     pcm_min_group: int = doc(3, "Mutually consistent loops needed before a group is accepted.")
     pcm_window: int = doc(20, "Keyframes along either trajectory within which two loops are compared.")
-    pcm_drift_sigma: float = doc(0.02, "Relative odometry drift (sigma per metre travelled) between two loops.")
-    post_check: bool = doc(True, "After an update, remove the newest loops if the graph error jumps.")
+    post_check: bool = doc(True, "After an update, remove the newest loops if the graph cannot agree with them.")
     post_check_chi2: float = doc(
-        30.0, "Mean whitened squared residual of the newest loops above which they are removed."
+        100.0, "Mean chi-square (6 DoF) residual of the newest loops after the update above which they are removed."
+    )
+    post_check_iterations: int = doc(
+        3, "Extra Gauss-Newton steps (forced relinearization) the graph gets to agree before loops are removed."
     )
 
 

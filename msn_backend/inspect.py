@@ -36,6 +36,10 @@ def summarize(run_dir: str | Path) -> dict:
     kinds: dict[str, int] = {}
     for r in snap.records:
         kinds[r.kind.value] = kinds.get(r.kind.value, 0) + 1
+    loops: dict[str, int] = {}
+    for lp in snap.loops:
+        name = f"{lp.status}_{lp.layer}" if lp.status == "rejected" else lp.status
+        loops[name] = loops.get(name, 0) + 1
     return {
         "run_dir": str(run_dir),
         "poses": len(snap.keys),
@@ -46,6 +50,7 @@ def summarize(run_dir: str | Path) -> dict:
         "graph_version": snap.graph_version,
         "robots": snap.robots,
         "keyframes": len(snap.keyframes),
+        "loop_decisions": loops,
         "read_from": source,
         **notes,
     }

@@ -102,6 +102,10 @@ class GraphCore:
     def pose(self, key: int) -> gtsam.Pose3:
         return self._isam.calculateEstimatePose3(key)
 
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        """6x6 marginal covariance of a pose in its tangent space ([rot, trans]), from iSAM2's Bayes tree."""
+        return np.asarray(self._isam.marginalCovariance(key))
+
     def estimate(self) -> gtsam.Values:
         return self._isam.calculateEstimate()
 
@@ -166,6 +170,15 @@ class GraphCore:
             recoveries=recoveries,
             new_keys=sorted(new_values),
         )
+
+    def iterate(self, iterations: int = 1) -> None:
+        """Extra Gauss-Newton steps with forced relinearization (after a large correction, such as a loop
+        closing a long drift, one iSAM2 update leaves the estimate short of the optimum)."""
+        params = gtsam.ISAM2UpdateParams()
+        params.force_relinearize = True
+        for _ in range(iterations):
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+        self.version += 1
 
     def rebuild(self, values: gtsam.Values | None = None) -> None:
         """Fresh iSAM2 from the active records, linearized at ``values`` (default: the current estimate)."""

@@ -40,6 +40,25 @@ class KeyframeInfo(msgspec.Struct, frozen=True):
     stamp_ns: int
 
 
+class LoopAudit(msgspec.Struct, frozen=True):
+    """One loop-closure decision: where the loop came from, which layer decided, and the numbers it used."""
+
+    loop_id: int
+    source: str
+    robot_from: str
+    id_from: int
+    robot_to: str
+    id_to: int
+    status: str
+    layer: str
+    reason: str
+    numbers: dict[str, float]
+    T_from_to: list[float] | None
+    """[x y z qx qy qz qw], or None when verification found no pose."""
+    covariance: list[float] | None
+    record_id: int
+
+
 class Snapshot(msgspec.Struct):
     graph_version: int
     journal_entries: int
@@ -51,6 +70,8 @@ class Snapshot(msgspec.Struct):
     keys: list[int]
     poses: bytes
     """(N, 7) float64 [x y z qx qy qz qw] in the order of ``keys``."""
+    loops: list[LoopAudit] = []
+    """Every loop-closure decision so far (accepted and rejected), for inspection."""
 
 
 _SNAP_ENC = msgspec.msgpack.Encoder()

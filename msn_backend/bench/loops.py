@@ -1,0 +1,200 @@
+"""``msn-backend bench loops``: the simulator's robot through the in-process backend, against baselines.
+
+Everything runs in one process on the same candidates: the backend's layered loop closure (ours), accept-all,
+GTSAM's GNC over the whole graph, and an oracle that keeps only the true loops (batch optimum). ATE is the
+translation RMSE after SE(3) alignment, computed with evo.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from evo.core import metrics
+from evo.core.trajectory import PoseTrajectory3D
+
+from factors.builders import between_record, msg_from_pose3, pose3_from_msg, to_gtsam
+from factors.records import FactorKind, FactorRecord
+from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
+from msn_backend.backend import Backend
+from msn_backend.config import Config
+from msn_backend.loops.closer import Loop, LoopStatus
+
+Progress = Callable[[int, int], None]
+
+
+def ate_m(T_world_cam_gt: np.ndarray, T_world_cam_est: np.ndarray) -> float:
+    """Translation RMSE after SE(3) (no scale) alignment, by evo."""
+    stamps = np.arange(len(T_world_cam_gt), dtype=float)
+    ref = PoseTrajectory3D(poses_se3=list(T_world_cam_gt), timestamps=stamps)
+    est = PoseTrajectory3D(poses_se3=list(T_world_cam_est), timestamps=stamps.copy())
+    est.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse))
+
+
+def _matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
+    return np.stack([values.atPose3(k).matrix() for k in keys])
+
+
+def _batch(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
+    graph = gtsam.NonlinearFactorGraph()
+    for r in records:
+        graph.add(to_gtsam(r))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
+def _gnc(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
+    """GTSAM's graduated non-convexity over the whole graph; odometry and prior are known inliers."""
+    graph = gtsam.NonlinearFactorGraph()
+    known = []
+    for i, r in enumerate(records):
+        graph.add(to_gtsam(r))
+        if r.kind is not FactorKind.LOOP:
+            known.append(i)
+    params = gtsam.GncLMParams()
+    params.setKnownInliers(known)
+    return gtsam.GncLMOptimizer(graph, initial, params).optimize()
+
+
+def _loop_record(i: int, lp: Loop, cfg: Config) -> FactorRecord:
+    g = cfg.graph
+    return between_record(
+        i, FactorKind.LOOP, lp.key_from, lp.key_to, msg_from_pose3(lp.T_from_to), lp.covariance, g.loop_kernel,
+        g.loop_kernel_param, lp.origin,
+    )  # fmt: skip
+
+
+def run(
+    path: str | Path,
+    fmt: TrajectoryFormat,
+    cfg: Config,
+    outliers: float = 0.5,
+    seed: int = 0,
+    sim_cfg: SimConfig | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    path = Path(path)
+    cfg = copy.deepcopy(cfg)
+    cfg.loops.trust_frontend_loops = False  # the simulator's random pairs arrive as front-end loops
+    sc = copy.deepcopy(sim_cfg) if sim_cfg is not None else SimConfig()
+    sc = dataclasses.replace(sc, outliers=outliers, seed=seed)
+    t0 = time.perf_counter()
+    sim = Simulator(read_trajectory(path, fmt), sc)
+    robot = "robot"
+    batches = sim.batches(robot=robot)
+    sim_s = time.perf_counter() - t0
+
+    backend = Backend.create(cfg, None, workers=True)
+    t0 = time.perf_counter()
+    for n, batch in enumerate(batches):
+        for msg in batch:
+            backend.submit(msg)
+        backend.commit()
+        if progress is not None:
+            progress(n + 1, len(batches))
+    backend.close()
+    ours_s = time.perf_counter() - t0
+
+    kf_ids = [b[0].id for b in batches]
+    keys = [backend.keys.pose(robot, i) for i in kf_ids]
+    gt = np.asarray(sim.gt_T_world_cam)
+    odo_values = gtsam.Values()
+    for k, b in zip(keys, batches, strict=True):
+        odo_values.insert(k, pose3_from_msg(b[0].T_world_cam))
+
+    # Candidates: every loop that reached the rejection layers with a measurement (verification passed).
+    loops = [lp for lp in backend.loops.loops if lp.T_from_to is not None]
+    truth = [sim.is_true_loop(lp.id_from, lp.id_to, lp.T_from_to.matrix()) for lp in loops]
+    accepted = [lp.status is LoopStatus.ACCEPTED for lp in loops]
+    n_true = sum(truth)
+    n_acc = sum(accepted)
+    n_acc_true = sum(a and t for a, t in zip(accepted, truth, strict=True))
+    by_layer: dict[str, int] = {}
+    for lp, t in zip(loops, truth, strict=True):
+        if lp.status is LoopStatus.REJECTED:
+            name = f"{lp.layer.value}_{'true' if t else 'false'}"
+            by_layer[name] = by_layer.get(name, 0) + 1
+
+    base = [r for r in backend.core.records if r.kind is not FactorKind.LOOP]
+    next_id = max(r.id for r in backend.core.records) + 1
+    cand_records = [_loop_record(next_id + i, lp, cfg) for i, lp in enumerate(loops)]
+    true_records = [r for r, t in zip(cand_records, truth, strict=True) if t]
+
+    t0 = time.perf_counter()
+    oracle = _batch(base + true_records, odo_values)
+    accept_all = _batch(base + cand_records, odo_values)
+    baselines_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        gnc = _gnc(base + cand_records, odo_values)
+        gnc_error = ""
+    except RuntimeError as exc:
+        gnc, gnc_error = None, str(exc).strip().splitlines()[0]
+    gnc_s = time.perf_counter() - t0
+
+    ate_oracle = ate_m(gt, _matrices(oracle, keys))
+    ate_ours = ate_m(gt, _matrices(backend.core.estimate(), keys))
+    out = {
+        "benchmark": "loops",
+        "dataset": path.name,
+        "outliers": outliers,
+        "seed": seed,
+        "keyframes": len(batches),
+        "candidates": len(loops),
+        "candidates_true": n_true,
+        "candidates_false": len(loops) - n_true,
+        "proposed_total": len(backend.loops.loops),
+        "rejected_at_verification": sum(lp.T_from_to is None for lp in backend.loops.loops),
+        "injected_false": len(sim.false_candidates),
+        "accepted": n_acc,
+        "accepted_true": n_acc_true,
+        "loop_precision": n_acc_true / n_acc if n_acc else float("nan"),
+        "loop_recall": n_acc_true / n_true if n_true else float("nan"),
+        "rejected_by_layer": by_layer,
+        "ate_odom_m": ate_m(gt, np.stack([pose3_from_msg(b[0].T_world_cam).matrix() for b in batches])),
+        "ate_ours_m": ate_ours,
+        "ate_oracle_m": ate_oracle,
+        "ate_ratio": ate_ours / ate_oracle if ate_oracle > 0 else float("nan"),
+        "ate_accept_all_m": ate_m(gt, _matrices(accept_all, keys)),
+        "ate_gnc_m": ate_m(gt, _matrices(gnc, keys)) if gnc is not None else float("nan"),
+        "p50_update_ms": float(np.percentile(backend.update_latencies_s, 50) * 1e3),
+        "p99_update_ms": float(np.percentile(backend.update_latencies_s, 99) * 1e3),
+        "place_query_ms_at_size": _query_time(backend),
+        "sim_s": sim_s,
+        "ours_total_s": ours_s,
+        "batch_baselines_s": baselines_s,
+        "gnc_s": gnc_s,
+    }
+    if gnc_error:
+        out["gnc_error"] = gnc_error
+    return out
+
+
+def _query_time(backend: Backend, sizes=(100_000,)) -> dict[str, float]:
+    """Place-recognition query time when the index holds ``sizes`` keyframes (random unit descriptors)."""
+    from msn_backend.loops.index import DescriptorIndex
+
+    dim = backend.loops.index.dim or 256
+    rng = np.random.default_rng(0)
+    out = {}
+    for n in sizes:
+        index = DescriptorIndex(dim, capacity=n)
+        vectors = rng.normal(size=(n, dim)).astype(np.float32)
+        for i in range(n):
+            index.add("r", i, vectors[i])
+        q = rng.normal(size=dim).astype(np.float32)
+        t0 = time.perf_counter()
+        reps = 20
+        for _ in range(reps):
+            index.query("r", q, k=5, min_score=0.75, temporal_gap=30)
+        out[str(n)] = (time.perf_counter() - t0) / reps * 1e3
+    return out

@@ -1,0 +1,72 @@
+"""Statistical tests a loop closure must pass: a Mahalanobis gate and pairwise consistency (PCM).
+
+Pure core. Poses are ``gtsam.Pose3``; covariances are 6x6 in GTSAM tangent order ``[rot, trans]`` for right
+perturbations ``T * Exp(xi)``, so they are moved between frames with ``Pose3.AdjointMap``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+
+@lru_cache(maxsize=32)
+def chi2_threshold(p: float, dof: int = 6) -> float:
+    return float(chi2.ppf(p, dof))
+
+
+def inverse_covariance(T: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
+    """Covariance of T^-1 given that of T: (T Exp(xi))^-1 = T^-1 Exp(-Ad_T xi)."""
+    A = T.AdjointMap()
+    return A @ cov @ A.T
+
+
+def compound(T_ab: gtsam.Pose3, cov_ab: np.ndarray, T_bc: gtsam.Pose3, cov_bc: np.ndarray):
+    """T_ac = T_ab T_bc with independent errors: (T_ac, cov_ac)."""
+    A = T_bc.inverse().AdjointMap()
+    return T_ab.compose(T_bc), A @ cov_ab @ A.T + cov_bc
+
+
+def mahalanobis_d2(error: np.ndarray, cov: np.ndarray) -> float:
+    cov = 0.5 * (cov + cov.T)
+    try:
+        return float(error @ np.linalg.solve(cov, error))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+def gate_d2(z: gtsam.Pose3, cov_z: np.ndarray, T_est: gtsam.Pose3, cov_est: np.ndarray) -> float:
+    """Squared Mahalanobis distance between a measured T_a_b and the estimate's, with both uncertainties."""
+    return mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(z)), cov_z + cov_est)
+
+
+def relative_covariance(T_a_b: gtsam.Pose3, cov_a: np.ndarray, cov_b: np.ndarray) -> np.ndarray:
+    """Covariance of T_a_b = T_w_a^-1 T_w_b from the marginal covariances of a and b taken as independent.
+
+    Both marginals grow with the path from the gauge, so their sum over-states the relative uncertainty: the
+    gate errs on the side of letting a loop through to the later layers.
+    """
+    A = T_a_b.inverse().AdjointMap()
+    return A @ cov_a @ A.T + cov_b
+
+
+def cycle_d2(
+    z_i: gtsam.Pose3,
+    cov_i: np.ndarray,
+    seg_a: tuple[gtsam.Pose3, np.ndarray],
+    z_j: gtsam.Pose3,
+    cov_j: np.ndarray,
+    seg_b: tuple[gtsam.Pose3, np.ndarray],
+) -> float:
+    """PCM consistency of loops i (a_i -> b_i) and j (a_j -> b_j): the cycle
+    z_i^-1 * T_{a_i a_j} * z_j * T_{b_j b_i} should be the identity, within its compounded covariance.
+    ``seg_a`` is (T_{a_i a_j}, cov) and ``seg_b`` is (T_{b_j b_i}, cov), along the robots' own trajectories.
+    """
+    T, cov = z_i.inverse(), inverse_covariance(z_i, cov_i)
+    T, cov = compound(T, cov, *seg_a)
+    T, cov = compound(T, cov, z_j, cov_j)
+    T, cov = compound(T, cov, *seg_b)
+    return mahalanobis_d2(gtsam.Pose3.Logmap(T), cov)

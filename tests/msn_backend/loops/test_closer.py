@@ -1,0 +1,147 @@
+"""The rejection layers end to end through the Backend (real GTSAM, no transport)."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.builders import msg_from_pose3
+from factors.records import FactorKind
+from msn_backend.backend import Backend
+from msn_backend.loops.closer import LoopLayer, LoopStatus
+from msn_backend.schema import EventKind, Keyframe, RelativeKind, RelativePose
+
+ODO_SIGMA = np.array([0.002] * 3 + [0.02] * 3)
+LOOP_SIGMA = np.array([0.005] * 3 + [0.05] * 3)
+
+
+def circle(n=80, radius=20.0):
+    """Ground truth: one lap of a circle, ending next to where it started."""
+    return [
+        gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([radius * np.sin(2 * np.pi * i / n),
+                    radius * (1 - np.cos(2 * np.pi * i / n)), 0.0]))
+        for i in range(n)
+    ]  # fmt: skip
+
+
+def noisy(T: gtsam.Pose3, sigma: np.ndarray, rng) -> gtsam.Pose3:
+    return T.compose(gtsam.Pose3.Expmap(rng.normal(0.0, sigma)))
+
+
+class Robot:
+    def __init__(self, name="r1", seed=0):
+        self.name, self.seq, self.rng = name, 0, np.random.default_rng(seed)
+
+    def _next(self):
+        self.seq += 1
+        return self.seq - 1
+
+    def keyframe(self, i, T):
+        return Keyframe(source=f"fe-{self.name}", seq=self._next(), stamp_ns=i, robot=self.name, id=i,
+                        T_world_cam=msg_from_pose3(T))  # fmt: skip
+
+    def relative(self, a, b, T, sigma, kind, to_robot=""):
+        return RelativePose(source=f"fe-{self.name}", seq=self._next(), stamp_ns=b, robot=self.name, kind=kind,
+                            from_id=a, to_id=b, T_from_to=msg_from_pose3(T), to_robot=to_robot,
+                            covariance=np.diag(sigma**2).ravel().tolist())  # fmt: skip
+
+
+def run(cfg, gt, loops, seed=0):
+    """Stream the chain (one commit per pose) with the given loops {query index: [(match, T_query_match)]}."""
+    robot = Robot(seed=seed)
+    backend = Backend.create(cfg, None, workers=False)
+    T = gt[0]
+    backend.submit(robot.keyframe(0, T))
+    backend.commit()
+    for i in range(1, len(gt)):
+        z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
+        T = T.compose(z)
+        backend.submit(robot.keyframe(i, T))
+        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        for j, T_ij in loops.get(i, []):
+            backend.submit(robot.relative(i, j, T_ij, LOOP_SIGMA, RelativeKind.LOOP))
+        backend.commit()
+    backend.close()
+    return backend
+
+
+@pytest.fixture
+def gated(cfg):
+    cfg.loops.trust_frontend_loops = False
+    cfg.refinement.enabled = False
+    return cfg
+
+
+def true_loops(gt, rng, queries=range(70, 80), offset=70):
+    return {i: [(i - offset, noisy(gt[i].between(gt[i - offset]), LOOP_SIGMA, rng))] for i in queries}
+
+
+def test_a_loop_50_m_wrong_is_rejected_and_the_estimate_is_unchanged(gated):
+    gt = circle()
+    wrong = gtsam.Pose3(gtsam.Rot3(), np.array([50.0, 0.0, 0.0])).compose(gt[75].between(gt[5]))
+    with_wrong = run(gated, gt, {75: [(5, wrong)]})
+    without = run(gated, gt, {})
+    (lp,) = with_wrong.loops.loops
+    assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.MAHALANOBIS
+    assert lp.numbers["mahalanobis_d2"] > 100
+    assert not [r for r in with_wrong.core.records if r.kind is FactorKind.LOOP]
+    a, b = with_wrong.core.estimate(), without.core.estimate()
+    assert max(a.atPose3(k).localCoordinates(b.atPose3(k)).__abs__().max() for k in a.keys()) < 1e-9
+    rejected = [e for e in with_wrong.events if e.kind is EventKind.LOOP_REJECTED]
+    assert len(rejected) == 1 and rejected[0].details["layer"] == "mahalanobis"
+
+
+def test_a_consistent_set_of_true_loops_is_all_accepted(gated):
+    gt = circle()
+    backend = run(gated, gt, true_loops(gt, np.random.default_rng(5)))
+    assert len(backend.loops.loops) == 10
+    assert all(lp.status is LoopStatus.ACCEPTED for lp in backend.loops.loops), [
+        (lp.layer, lp.reason) for lp in backend.loops.loops
+    ]
+    assert len([r for r in backend.core.records if r.kind is FactorKind.LOOP]) == 10
+
+
+def test_false_loops_among_true_ones_are_refused_by_pcm(gated):
+    gt = circle()
+    rng = np.random.default_rng(6)
+    loops = true_loops(gt, rng)
+    # Plausible but wrong: near-identity poses between places 10-20 m apart, each wrong differently, and
+    # inside the Mahalanobis gate (their covariance is inflated as a front-end that over-trusts itself
+    # would not do, but a confused one might).
+    for i, j in [(72, 10), (76, 14), (78, 2)]:
+        loops.setdefault(i, []).append((j, gtsam.Pose3(gtsam.Rot3.Yaw(rng.normal(0, 0.05)), rng.normal(0, 1.0, 3))))
+    gated.loops.mahalanobis = False
+    backend = run(gated, gt, loops)
+    status = {(lp.id_from, lp.id_to): lp for lp in backend.loops.loops}
+    for i, j in [(72, 10), (76, 14), (78, 2)]:
+        assert status[(i, j)].status is LoopStatus.REJECTED and status[(i, j)].layer is LoopLayer.PCM
+    assert sum(lp.status is LoopStatus.ACCEPTED for lp in backend.loops.loops) == 10
+
+
+def test_a_loop_removed_by_the_post_check_leaves_the_graph_as_if_it_never_came(gated):
+    gt = circle()
+    gated.loops.mahalanobis = gated.loops.pcm = False
+    wrong = gtsam.Pose3(gtsam.Rot3(), np.array([50.0, 0.0, 0.0])).compose(gt[75].between(gt[5]))
+    with_wrong = run(gated, gt, {75: [(5, wrong)]})
+    without = run(gated, gt, {})
+    (lp,) = with_wrong.loops.loops
+    assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.POST_CHECK
+    assert lp.numbers["post_mean_chi2"] > gated.loops.post_check_chi2
+
+    def factors(b):
+        return [(r.kind, r.keys, r.measurement, r.covariance) for r in b.core.records]
+
+    assert factors(with_wrong) == factors(without)
+    assert not [r for r in with_wrong.core.records if r.kind is FactorKind.LOOP]
+    a, b = with_wrong.core.estimate(), without.core.estimate()
+    worst = max(np.abs(a.atPose3(k).localCoordinates(b.atPose3(k))).max() for k in b.keys())
+    assert worst < 1e-4
+    assert with_wrong.core.error() == pytest.approx(without.core.error(), rel=1e-3, abs=1e-6)
+
+
+def test_every_layer_off_accepts_what_comes(gated):
+    gt = circle()
+    gated.loops.mahalanobis = gated.loops.pcm = gated.loops.post_check = False
+    wrong = gtsam.Pose3(gtsam.Rot3(), np.array([50.0, 0.0, 0.0])).compose(gt[75].between(gt[5]))
+    backend = run(gated, gt, {75: [(5, wrong)]})
+    (lp,) = backend.loops.loops
+    assert lp.status is LoopStatus.ACCEPTED and lp.layer is LoopLayer.NONE
