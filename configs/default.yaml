@@ -17,8 +17,8 @@ graph:
   prior_sigma_rot: 1.0e-06
   # Sigma (m) of the prior that fixes the first pose of the first robot.
   prior_sigma_trans: 1.0e-06
-  # Sigma of the weak prior on the first pose of every later robot (until loops join them).
-  other_robot_prior_sigma: 10.0
+  # Sigma (rad, m) of the weak prior fixing a later robot's first pose until loops join it to the map.
+  other_robot_prior_sigma: 1.0
   # Robust kernel on loop-closure factors.
   loop_kernel: huber
   # Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.

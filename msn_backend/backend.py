@@ -368,7 +368,8 @@ class Backend:
 
     def _decide_loops(self, flush: bool = False) -> list[Loop]:
         """Accepted loops of this commit (their records are queued); every decision is reported."""
-        decided = self.loops.flush(self.core) if flush else self.loops.decide(self.core)
+        decide = self.loops.flush if flush else self.loops.decide
+        decided = decide(self.core, self._same_frame)
         accepted = [lp for lp in decided if lp.status is LoopStatus.ACCEPTED]
         g = self.cfg.graph
         for lp in accepted:
@@ -389,6 +390,9 @@ class Backend:
             self.stats.loops_since_refinement += 1
         self._report_loops([lp for lp in decided if lp.status is LoopStatus.REJECTED])
         return accepted
+
+    def _same_frame(self, robot_a: str, robot_b: str) -> bool:
+        return robot_a == robot_b or (robot_a in self._joined and robot_b in self._joined)
 
     def _post_check(self, accepted: list[Loop]) -> None:
         """Remove this commit's loops when, after the update, the graph still cannot agree with them.

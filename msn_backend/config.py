@@ -69,7 +69,8 @@ class GraphConfig:
     prior_sigma_rot: float = doc(1e-6, "Sigma (rad) of the prior that fixes the first pose of the first robot.")
     prior_sigma_trans: float = doc(1e-6, "Sigma (m) of the prior that fixes the first pose of the first robot.")
     other_robot_prior_sigma: float = doc(
-        10.0, "Sigma of the weak prior on the first pose of every later robot (until loops join them)."
+        1.0,
+        "Sigma (rad, m) of the weak prior fixing a later robot's first pose until loops join it to the map.",
     )
     loop_kernel: RobustKernelKind = doc(RobustKernelKind.HUBER, "Robust kernel on loop-closure factors.")
     loop_kernel_param: float = doc(1.345, "Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.")

@@ -43,7 +43,7 @@ def _matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
     return np.stack([values.atPose3(k).matrix() for k in keys])
 
 
-def _batch(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
+def batch_solve(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
     graph = gtsam.NonlinearFactorGraph()
     for r in records:
         graph.add(to_gtsam(r))
@@ -65,7 +65,7 @@ def _gnc(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
     return gtsam.GncLMOptimizer(graph, initial, params).optimize()
 
 
-def _loop_record(i: int, lp: Loop, cfg: Config) -> FactorRecord:
+def loop_record(i: int, lp: Loop, cfg: Config) -> FactorRecord:
     g = cfg.graph
     return between_record(
         i, FactorKind.LOOP, lp.key_from, lp.key_to, msg_from_pose3(lp.T_from_to), lp.covariance, g.loop_kernel,
@@ -126,12 +126,12 @@ def run(
 
     base = [r for r in backend.core.records if r.kind is not FactorKind.LOOP]
     next_id = max(r.id for r in backend.core.records) + 1
-    cand_records = [_loop_record(next_id + i, lp, cfg) for i, lp in enumerate(loops)]
+    cand_records = [loop_record(next_id + i, lp, cfg) for i, lp in enumerate(loops)]
     true_records = [r for r, t in zip(cand_records, truth, strict=True) if t]
 
     t0 = time.perf_counter()
-    oracle = _batch(base + true_records, odo_values)
-    accept_all = _batch(base + cand_records, odo_values)
+    oracle = batch_solve(base + true_records, odo_values)
+    accept_all = batch_solve(base + cand_records, odo_values)
     baselines_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:

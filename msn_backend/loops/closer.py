@@ -166,8 +166,12 @@ class LoopCloser:
 
     # -- decisions (commit time) --------------------------------------------------------------------------
 
-    def decide(self, view: EstimateView) -> list[Loop]:
-        """Gate every waiting loop whose ends have estimates; returns the loops decided now (either way)."""
+    def decide(self, view: EstimateView, same_frame=lambda robot_a, robot_b: True) -> list[Loop]:
+        """Gate every waiting loop whose ends have estimates; returns the loops decided now (either way).
+
+        ``same_frame(a, b)`` says whether two robots' poses already share a map; until they do, their relative
+        pose is unobservable and the Mahalanobis gate cannot judge a loop between them (PCM still does).
+        """
         decided: list[Loop] = []
         ready = [lp for lp in self._waiting if view.has_key(lp.key_from) and view.has_key(lp.key_to)]
         if not ready:
@@ -176,7 +180,7 @@ class LoopCloser:
         self._waiting = [lp for lp in self._waiting if lp.loop_id not in ready_ids]
         fresh: list[Loop] = []
         for lp in ready:
-            if self.cfg.mahalanobis:
+            if self.cfg.mahalanobis and same_frame(lp.robot_from, lp.robot_to):
                 Ta, Tb = view.pose(lp.key_from), view.pose(lp.key_to)
                 T_est = Ta.between(Tb)
                 cov_est = gates.relative_covariance(
@@ -289,9 +293,9 @@ class LoopCloser:
         self._pool = still
         return decided
 
-    def flush(self, view: EstimateView) -> list[Loop]:
+    def flush(self, view: EstimateView, same_frame=lambda robot_a, robot_b: True) -> list[Loop]:
         """At the end of a session: decide what can be, refuse the loops still waiting for company."""
-        decided = self.decide(view)
+        decided = self.decide(view, same_frame)
         for lp in self._pool + self._waiting:
             reason = "session ended before a consistent group formed"
             decided.append(lp.decide(LoopStatus.REJECTED, LoopLayer.PCM, reason))

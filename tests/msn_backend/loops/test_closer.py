@@ -145,3 +145,42 @@ def test_every_layer_off_accepts_what_comes(gated):
     backend = run(gated, gt, {75: [(5, wrong)]})
     (lp,) = backend.loops.loops
     assert lp.status is LoopStatus.ACCEPTED and lp.layer is LoopLayer.NONE
+
+
+def test_inter_robot_loops_join_two_trajectories(gated):
+    gt = circle()
+    r1, r2 = Robot("r1", seed=1), Robot("r2", seed=2)
+    backend = Backend.create(gated, None, workers=False)
+    # r2 drives the same circle but starts believing it is 5 m off: its own world frame differs from r1's.
+    offset = gtsam.Pose3(gtsam.Rot3.Yaw(0.3), np.array([5.0, -3.0, 0.0]))
+    T1, T2 = gt[0], offset.compose(gt[0])
+    backend.submit(r1.keyframe(0, T1))
+    backend.submit(r2.keyframe(0, T2))
+    backend.commit()
+    for i in range(1, 40):
+        for robot, name in ((r1, "r1"), (r2, "r2")):
+            z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
+            if name == "r1":
+                T1 = T1.compose(z)
+            else:
+                T2 = T2.compose(z)
+            backend.submit(robot.keyframe(i, T1 if name == "r1" else T2))
+            backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        if 30 <= i < 36:  # r2 recognises r1's places 20 keyframes back
+            z = noisy(gt[i].between(gt[i - 20]), LOOP_SIGMA, r2.rng)
+            backend.submit(r2.relative(i, i - 20, z, LOOP_SIGMA, RelativeKind.LOOP, to_robot="r1"))
+        backend.commit()
+    backend.close()
+    assert [lp.status for lp in backend.loops.loops] == [LoopStatus.ACCEPTED] * 6
+    assert any(e.kind is EventKind.ROBOT_JOINED and e.robot == "r2" for e in backend.events)
+    est = backend.core.estimate()
+
+    def gap(i):  # both robots drove the same circle: after joining, their i-th poses coincide up to drift
+        return np.linalg.norm(est.atPose3(backend.keys.pose("r1", i)).translation() - est.atPose3(
+            backend.keys.pose("r2", i)).translation())  # fmt: skip
+
+    assert np.linalg.norm(offset.translation()) > 5.0  # where r2 started out, in r1's frame
+    for i in range(30, 36):  # where the loops put r2, seen from r1's map
+        T_r2 = est.atPose3(backend.keys.pose("r1", i - 20)).compose(gt[i - 20].between(gt[i]))
+        assert np.linalg.norm(T_r2.translation() - est.atPose3(backend.keys.pose("r2", i)).translation()) < 0.2
+    assert max(gap(i) for i in range(40)) < 1.5  # the rest, apart by the two robots' independent drift
