@@ -2,10 +2,10 @@
 
 import numpy as np
 
+from factors.records import FactorKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
-from factors.records import FactorKind
-from msn_backend.bench.loops import batch_solve, loop_record, ate_m
+from msn_backend.bench.loops import ate_m, batch_solve, loop_record
 from msn_backend.loops.closer import LoopSource, LoopStatus
 from tests.conftest import data_file
 
