@@ -1,4 +1,5 @@
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -67,3 +68,8 @@ def test_zenoh_defaults_are_loopback_without_scouting():
     z = Config().zenoh
     assert not z.multicast_scouting and not z.gossip_scouting
     assert all(e.startswith("tcp/127.0.0.1:") for e in z.listen)
+
+
+@pytest.mark.parametrize("preset", sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml")))
+def test_every_preset_loads(preset):
+    load_config(preset)

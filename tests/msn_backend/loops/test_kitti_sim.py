@@ -6,7 +6,9 @@ from factors.records import FactorKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
 from msn_backend.bench.loops import ate_m, batch_solve, loop_record
+from msn_backend.inspect import summarize
 from msn_backend.loops.closer import LoopSource, LoopStatus
+from msn_backend.schema import LoopCandidate
 from tests.conftest import data_file
 
 
@@ -41,6 +43,8 @@ def test_kitti_05_slice_with_half_false_candidates(cfg, tmp_path):
     oracle = batch_solve(base + true_loops, est)
     assert ours <= 1.10 * ate_m(sim.gt_T_world_cam, np.stack([oracle.atPose3(k).matrix() for k in keys]))
 
+    assert summarize(tmp_path / "run")["loop_decisions"]["accepted"] == sum(accepted)  # kept for inspection
+
     # Decisions happen at commits; a replay of the journal reaches the same ones and the same graph.
     again = Backend.resume(tmp_path / "run", workers=False)
     assert [(lp.status, lp.layer) for lp in again.loops.loops] == [(lp.status, lp.layer) for lp in backend.loops.loops]
@@ -48,3 +52,39 @@ def test_kitti_05_slice_with_half_false_candidates(cfg, tmp_path):
     replayed = again.core.estimate()
     assert max(np.abs(replayed.atPose3(k).localCoordinates(est.atPose3(k))).max() for k in keys) < 1e-6
     again.close()
+
+
+def test_a_front_end_loop_candidate_is_verified_by_the_backend(cfg):
+    """A LoopCandidate names two keyframes; the backend's RANSAC on their features supplies the pose."""
+    T = read_trajectory(data_file("trajectories/kitti_odometry_gt/05.txt"), TrajectoryFormat.KITTI)[:1600]
+    sim = Simulator(T, SimConfig(outliers=0.0, seed=1))
+    cfg.refinement.enabled = False
+    cfg.loops.tau_co = 1.01  # place recognition finds nothing: only the front-end's candidates count
+    revisit = sim.true_revisits[0]
+    backend = Backend.create(cfg, None, workers=False)
+    batches = sim.batches()
+    for batch in batches:
+        for msg in batch:
+            backend.submit(msg)
+        if batch[0].id == revisit.query_id:
+            kf = batch[0]
+            for match_id in (revisit.match_id - 1, revisit.match_id, revisit.match_id + 1):  # a group for PCM
+                backend.submit(
+                    LoopCandidate(
+                        source="detector",
+                        seq=match_id - revisit.match_id + 1,
+                        stamp_ns=kf.stamp_ns,
+                        robot=kf.robot,
+                        query_id=kf.id,
+                        match_id=match_id,
+                        score=0.9,
+                    )  # fmt: skip
+                )
+        backend.commit()
+    backend.close()
+    loops = backend.loops.loops
+    assert [lp.source for lp in loops] == [LoopSource.CANDIDATE] * 3
+    for lp in loops:
+        assert lp.numbers["inliers"] >= cfg.loops.min_inliers
+        assert sim.is_true_loop(lp.id_from, lp.id_to, lp.T_from_to.matrix())
+        assert lp.status is LoopStatus.ACCEPTED, lp.reason
