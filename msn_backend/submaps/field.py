@@ -1,0 +1,73 @@
+"""Tri-plane + MLP neural field of one submap (pure torch: no Zenoh, no files).
+
+The field lives in submap-local coordinates: a point is normalised by the submap's bounds, contracted with the
+L-infinity norm (so the background beyond the bounds still lands on the planes), projected onto the xy, xz and
+yz planes, looked up bilinearly, and the concatenated features plus a positional encoding are decoded by a small
+MLP into an occupancy in [0, 1] and an RGB colour in [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    resolution: int = 128
+    """Plane size N (N x N per plane)."""
+    channels: int = 16
+    """Feature channels C per plane."""
+    hidden: int = 32
+    layers: int = 2
+    frequencies: int = 4
+    """Positional-encoding octaves of the contracted point."""
+
+
+def contract(x: torch.Tensor) -> torch.Tensor:
+    """L-infinity scene contraction: identity inside the unit cube, the rest of space squeezed into [-2, 2]^3."""
+    n = x.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
+    return torch.where(n <= 1.0, x, (2.0 - 1.0 / n) * (x / n))
+
+
+def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
+    if frequencies == 0:
+        return x
+    scales = 2.0 ** torch.arange(frequencies, dtype=x.dtype, device=x.device) * torch.pi
+    xs = x[..., None, :] * scales[:, None]  # (..., F, 3)
+    return torch.cat([x, torch.sin(xs).flatten(-2), torch.cos(xs).flatten(-2)], dim=-1)
+
+
+class TriPlaneField(nn.Module):
+    def __init__(self, cfg: FieldConfig, center: torch.Tensor, half_extent: float):
+        super().__init__()
+        self.cfg = cfg
+        n, c = cfg.resolution, cfg.channels
+        self.planes = nn.Parameter(0.1 * torch.randn(3, c, n, n))
+        # Bounds of the submap in its own frame; buffers so they travel with state_dict and .to(device).
+        self.register_buffer("center", torch.as_tensor(center, dtype=torch.float32).reshape(3))
+        self.register_buffer("half_extent", torch.tensor(float(half_extent)))
+        width = 3 * c + 3 + 6 * cfg.frequencies
+        layers: list[nn.Module] = []
+        for _ in range(cfg.layers):
+            layers += [nn.Linear(width, cfg.hidden), nn.ReLU()]
+            width = cfg.hidden
+        self.mlp = nn.Sequential(*layers, nn.Linear(width, 4))
+
+    def features(self, x_submap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(plane features, contracted point in [-2, 2]^3) of (..., 3) submap-frame points."""
+        u = contract((x_submap - self.center) / self.half_extent)
+        g = (u / 2.0).reshape(1, -1, 1, 3)  # grid_sample wants [-1, 1]
+        coords = torch.stack([g[..., [0, 1]], g[..., [0, 2]], g[..., [1, 2]]])  # xy, xz, yz: (3, 1, M, 1, 2)
+        f = functional.grid_sample(self.planes, coords.reshape(3, -1, 1, 2), mode="bilinear", align_corners=True)
+        f = f.squeeze(-1).permute(2, 0, 1).reshape(*x_submap.shape[:-1], -1)  # (..., 3C) concatenated
+        return f, u
+
+    def forward(self, x_submap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Occupancy (...,) and RGB (..., 3), both in [0, 1]."""
+        f, u = self.features(x_submap)
+        out = self.mlp(torch.cat([f, positional_encoding(u, self.cfg.frequencies)], dim=-1))
+        return torch.sigmoid(out[..., 0]), torch.sigmoid(out[..., 1:])

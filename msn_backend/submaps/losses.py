@@ -1,0 +1,43 @@
+"""Training losses (pure torch)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def photometric_l2(rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return ((rgb - target) ** 2).sum(dim=-1).mean()
+
+
+def normalized_depth(depth: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Scale- and shift-invariant depth loss: the rendered depth, best aligned to the target by a least-squares
+    scale and shift, against the target. Monocular priors (inverse depth from a network) have neither."""
+    m = valid if valid is not None else torch.ones_like(target, dtype=torch.bool)
+    d, g = depth[m], target[m]
+    if d.numel() < 2:
+        return depth.sum() * 0.0
+    A = torch.stack([d, torch.ones_like(d)], dim=-1)
+    sol = torch.linalg.lstsq(A, g[:, None]).solution.squeeze(-1)
+    return ((A @ sol - g) ** 2).mean()
+
+
+def depth_l1(depth: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Metric depth loss where the sensor measured depth (RGB-D)."""
+    m = valid if valid is not None else target > 0
+    return (depth[m] - target[m]).abs().mean() if m.any() else depth.sum() * 0.0
+
+
+def distillation(
+    teacher: tuple[torch.Tensor, torch.Tensor],
+    student: tuple[torch.Tensor, torch.Tensor],
+    w_g: float,
+    w_c: float,
+    weights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``sum w_g |o_i - o_j|^2 + w_c |c_i - c_j|^2`` over overlap points (mean, optionally weighted by
+    keyframe visibility). The teacher's outputs are detached: its parameters never change."""
+    (o_t, c_t), (o_s, c_s) = teacher, student
+    per_point = w_g * (o_t.detach() - o_s) ** 2 + w_c * ((c_t.detach() - c_s) ** 2).sum(dim=-1)
+    if weights is None:
+        return per_point.mean()
+    return (weights * per_point).sum() / weights.sum().clamp_min(1e-12)

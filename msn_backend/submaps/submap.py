@@ -1,0 +1,127 @@
+"""Submaps on pose nodes: re-anchoring, progressive allocation, distillation (pure torch + numpy).
+
+A submap's field never sees world coordinates. Rays reach it through ``T_submap_cam = T_world_submap^-1
+T_world_cam``, so when the graph moves the anchor (a loop closure) only ``T_world_submap`` changes, and nothing
+is retrained. Poses are 4x4 float64 tensors; rays are built in float32 only after composing them.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import torch
+
+from msn_backend.submaps.field import TriPlaneField
+from msn_backend.submaps.losses import distillation
+from msn_backend.submaps.render import Pinhole, Rendered, camera_rays, render_rays, sample_depths
+
+
+class SubmapState(enum.StrEnum):
+    ACTIVE = "active"
+    FROZEN = "frozen"
+    OFFLOADED = "offloaded"
+
+
+@dataclass
+class Submap:
+    id: int
+    anchor_key: int
+    """Graph key of the submap's anchor node (``s`` in the key scheme)."""
+    T_world_submap: torch.Tensor
+    """4x4 float64, from the latest estimate of ``anchor_key``."""
+    field: TriPlaneField | None
+    keyframes: list[int] = field(default_factory=list)
+    state: SubmapState = SubmapState.ACTIVE
+
+    def T_submap(self, T_world_x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.inv(self.T_world_submap) @ T_world_x.to(torch.float64)
+
+    def center_world(self) -> torch.Tensor:
+        c = self.field.center.to(torch.float64) if self.field is not None else torch.zeros(3, dtype=torch.float64)
+        return self.T_world_submap[:3, :3] @ c + self.T_world_submap[:3, 3]
+
+    def reanchor(self, T_world_submap: torch.Tensor) -> None:
+        """A new graph estimate of the anchor: the field follows, unchanged."""
+        self.T_world_submap = T_world_submap.to(torch.float64).clone()
+
+
+def render_view(
+    submap: Submap,
+    T_world_cam: torch.Tensor,
+    cam: Pinhole,
+    pixels: torch.Tensor,
+    near: float,
+    far: float,
+    n_samples: int,
+    depth: torch.Tensor | None = None,
+) -> Rendered:
+    """Render ``pixels`` of a camera at ``T_world_cam`` from one submap (deterministic sample placement)."""
+    T_submap_cam = submap.T_submap(T_world_cam).to(torch.float32)
+    origins, dirs = camera_rays(T_submap_cam, cam, pixels.to(torch.float32))
+    t = sample_depths(len(pixels), n_samples, near, far, depth=depth, perturb=False)
+    return render_rays(submap.field, origins, dirs, t)
+
+
+def visible_share(
+    cam: Pinhole, T_world_cam: torch.Tensor, T_world_keyframes: torch.Tensor, look_at_m: float, far: float
+) -> float:
+    """Share of keyframes whose viewed point (``look_at_m`` along their optical axis) the current camera sees.
+
+    This is the paper's ``|K_i ∩ V_t| / |K_i|`` with a keyframe standing for the region it looked at.
+    """
+    if len(T_world_keyframes) == 0:
+        return 1.0
+    T = T_world_keyframes.to(torch.float64)
+    points = T[:, :3, 3] + look_at_m * T[:, :3, 2]
+    T_cam_world = torch.linalg.inv(T_world_cam.to(torch.float64))
+    p = points @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = p[:, 2]
+    u = cam.fx * p[:, 0] / z.clamp_min(1e-9) + cam.cx
+    v = cam.fy * p[:, 1] / z.clamp_min(1e-9) + cam.cy
+    seen = (z > 0) & (z < far) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    return float(seen.double().mean())
+
+
+class AllocationReason(enum.StrEnum):
+    FIRST = "first"
+    DISTANCE = "distance"
+    VISIBILITY = "visibility"
+
+
+def allocation_needed(
+    active: Submap | None, T_world_cam: torch.Tensor, share_visible: float, delta_dist: float, delta_vis: float
+) -> AllocationReason | None:
+    """The paper's trigger: camera farther than ``delta_dist`` from the active submap's centre, or fewer than
+    ``delta_vis`` of its keyframes visible."""
+    if active is None:
+        return AllocationReason.FIRST
+    if float(torch.linalg.norm(T_world_cam[:3, 3].to(torch.float64) - active.center_world())) > delta_dist:
+        return AllocationReason.DISTANCE
+    if share_visible < delta_vis:
+        return AllocationReason.VISIBILITY
+    return None
+
+
+def distill_step(
+    teacher: Submap,
+    student: Submap,
+    points_world: torch.Tensor,
+    optimizer: torch.optim.Optimizer,
+    w_g: float,
+    w_c: float,
+    weights: torch.Tensor | None = None,
+) -> float:
+    """One step of inter-submap distillation on overlap points; only the student's parameters move."""
+
+    def local(s: Submap) -> torch.Tensor:
+        T = torch.linalg.inv(s.T_world_submap)
+        return (points_world.to(torch.float64) @ T[:3, :3].T + T[:3, 3]).to(torch.float32)
+
+    with torch.no_grad():
+        taught = teacher.field(local(teacher))
+    loss = distillation(taught, student.field(local(student)), w_g, w_c, weights)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.item()
