@@ -44,9 +44,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update)
+    elif args.what == "mapping":
+        from msn_backend.bench import mapping
+
+        update, bar = progress_bar(Path(args.path).name)
+        with bar:
+            result = mapping.run(args.path, budget_s=args.budget_s, progress=update)
     elif args.what == "loops":
         from frontends.sim import TrajectoryFormat
-
         from msn_backend.bench import loops
 
         update, bar = progress_bar(Path(args.path).name)
@@ -127,14 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
     b.add_argument(
         "what",
-        choices=["pgo", "transport", "loops"],
+        choices=["pgo", "transport", "loops", "mapping"],
         help="pgo: in-process vs bare iSAM2 and batch LM; transport: the same over Zenoh; "
-        "loops: the simulator's robot with false loop candidates, against accept-all, GNC and an oracle",
+        "loops: the simulator's robot with false loop candidates, against accept-all, GNC and an oracle; "
+        "mapping: neural submaps on an RGB-D folder, held-out view synthesis",
     )
     b.add_argument("path", help="pose-graph file (g2o or TORO), or a trajectory for loops")
     b.add_argument("--format", choices=["kitti", "tum"], default="kitti", help="loops: trajectory format")
     b.add_argument("--outliers", type=float, default=0.5, help="loops: share of false loop candidates")
     b.add_argument("--seed", type=int, default=0, help="loops: simulator seed")
+    b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
     b.add_argument("--config", help="config preset (default configs/default.yaml)")
     b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")
     b.add_argument("--json", action="store_true", help="print one JSON object")

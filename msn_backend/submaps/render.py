@@ -23,11 +23,14 @@ class Pinhole:
 
 
 def pixel_grid(cam: Pinhole, width: int | None = None, height: int | None = None) -> torch.Tensor:
-    """(H*W, 2) pixel centres [u, v] of a (possibly down-scaled) image of ``cam``."""
+    """(H*W, 2) pixel centres [u, v] of a (possibly down-scaled) image of ``cam``, in ``cam``'s pixels.
+
+    OpenCV convention, as Open3D's and the readers' intrinsics: pixel (0, 0) is centred at u = v = 0.
+    """
     w, h = width or cam.width, height or cam.height
     su, sv = cam.width / w, cam.height / h
-    v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
-    return torch.stack([u.reshape(-1) * su, v.reshape(-1) * sv], dim=-1)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    return torch.stack([(u.reshape(-1) + 0.5) * su - 0.5, (v.reshape(-1) + 0.5) * sv - 0.5], dim=-1)
 
 
 def camera_rays(T_frame_cam: torch.Tensor, cam: Pinhole, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -113,9 +113,9 @@ def test_normalized_depth_ignores_scale_and_shift():
 
 
 def test_allocation_triggers_at_delta_dist_and_delta_vis():
-    active = make_submap()  # centre at (0, 0, 2) in the world
-    near_centre = pose(0.0, (0.0, 0.0, 2.0 - 1.99))
-    far_away = pose(0.0, (0.0, 0.0, 2.0 - 2.01))
+    active = make_submap(anchor=pose(0.0, (1.0, 0.0, 0.0)))  # its anchor camera, the submap's centre, at x = 1
+    near_centre = pose(0.0, (1.0 + 1.99, 0.0, 0.0))
+    far_away = pose(0.0, (1.0, 0.0, -2.01))
     assert allocation_needed(None, near_centre, 1.0, 2.0, 0.6) is AllocationReason.FIRST
     assert allocation_needed(active, near_centre, 1.0, 2.0, 0.6) is None
     assert allocation_needed(active, far_away, 1.0, 2.0, 0.6) is AllocationReason.DISTANCE

@@ -1,0 +1,160 @@
+"""Progressive multi-submap mapping: allocation, training of the active submap, rendering (pure torch).
+
+Keyframes arrive with RGB, metric depth and their latest pose estimate. The first keyframe of a submap is its
+anchor: the submap frame is that keyframe's camera frame, so ``T_world_submap`` is the anchor's pose and follows
+the graph. Only the active submap trains; older ones are frozen (and, later, offloaded).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from msn_backend.submaps.field import FieldConfig, TriPlaneField
+from msn_backend.submaps.losses import depth_l1, photometric_l2
+from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, render_rays, sample_depths
+from msn_backend.submaps.submap import (
+    AllocationReason,
+    Submap,
+    SubmapState,
+    allocation_needed,
+    visible_share,
+)
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    field: FieldConfig = field(default_factory=FieldConfig)
+    half_extent_m: float = 2.5
+    """Half size of a submap's bounds, centred ``half_extent_m`` in front of its anchor camera."""
+    rays: int = 1024
+    samples: int = 32
+    near_m: float = 0.1
+    far_m: float = 8.0
+    lr: float = 1e-2
+    depth_weight: float = 0.1
+    delta_dist: float = 2.0
+    delta_vis: float = 0.6
+    device: str = "cpu"
+
+
+@dataclass
+class MapKeyframe:
+    kf_id: int
+    rgb: torch.Tensor
+    """(H, W, 3) float32 in [0, 1]"""
+    depth: torch.Tensor
+    """(H, W) float32 metres, 0 where unknown"""
+    T_world_cam: torch.Tensor
+    """4x4 float64, latest estimate"""
+    cam: Pinhole
+
+
+class Mapper:
+    def __init__(self, cfg: MapperConfig, seed: int = 0):
+        self.cfg = cfg
+        self.submaps: list[Submap] = []
+        self.keyframes: dict[int, MapKeyframe] = {}
+        self._optimizer: torch.optim.Optimizer | None = None
+        self._generator = torch.Generator().manual_seed(seed)
+        self._seed = seed
+        self.iterations = 0
+
+    @property
+    def active(self) -> Submap | None:
+        return self.submaps[-1] if self.submaps and self.submaps[-1].state is SubmapState.ACTIVE else None
+
+    def add_keyframe(self, kf: MapKeyframe) -> AllocationReason | None:
+        """Register a keyframe; opens a new submap (freezing the active one) when the paper's trigger fires."""
+        self.keyframes[kf.kf_id] = kf
+        active = self.active
+        share = 1.0
+        if active is not None:
+            poses = torch.stack([self.keyframes[k].T_world_cam for k in active.keyframes])
+            share = visible_share(kf.cam, kf.T_world_cam, poses, look_at_m=self.cfg.half_extent_m, far=self.cfg.far_m)
+        reason = allocation_needed(active, kf.T_world_cam, share, self.cfg.delta_dist, self.cfg.delta_vis)
+        if reason is not None:
+            if active is not None:
+                active.state = SubmapState.FROZEN
+                active.field.requires_grad_(False)
+            self._open(kf)
+        self.active.keyframes.append(kf.kf_id)
+        return reason
+
+    def _open(self, anchor: MapKeyframe) -> None:
+        torch.manual_seed(self._seed + len(self.submaps))
+        c = self.cfg
+        f = TriPlaneField(c.field, center=torch.tensor([0.0, 0.0, c.half_extent_m]), half_extent=c.half_extent_m)
+        f = f.to(c.device)
+        self.submaps.append(Submap(len(self.submaps), anchor.kf_id, anchor.T_world_cam.clone(), f))
+        self._optimizer = torch.optim.Adam(f.parameters(), lr=c.lr)
+
+    def reanchor(self, T_world_anchor: dict[int, torch.Tensor]) -> None:
+        """A new graph estimate: submaps follow their anchor keyframe, keyframes take their new poses."""
+        for kf_id, T in T_world_anchor.items():
+            if kf_id in self.keyframes:
+                self.keyframes[kf_id].T_world_cam = T.to(torch.float64)
+        for s in self.submaps:
+            if s.anchor_key in T_world_anchor:
+                s.reanchor(T_world_anchor[s.anchor_key])
+
+    def train_step(self) -> float:
+        """One optimisation step of the active submap on rays from its keyframes (poses in the submap frame)."""
+        s = self.active
+        c = self.cfg
+        g = self._generator
+        ids = s.keyframes
+        pick = torch.randint(len(ids), (c.rays,), generator=g)
+        origins, dirs, rgb_gt, depth_gt = [], [], [], []
+        for j in pick.unique().tolist():
+            kf = self.keyframes[ids[j]]
+            n = int((pick == j).sum())
+            h, w = kf.depth.shape
+            flat = torch.randint(h * w, (n,), generator=g)
+            pix = torch.stack([(flat % w).float(), (flat // w).float()], dim=-1)  # OpenCV: centres at integers
+            o, d = camera_rays(s.T_submap(kf.T_world_cam).to(torch.float32), kf.cam, pix)
+            z = kf.depth.reshape(-1)[flat]
+            # Sensor depth is camera-z; along the ray it is longer by 1 / cos(angle to the optical axis).
+            d_cam = torch.stack([(pix[:, 0] - kf.cam.cx) / kf.cam.fx, (pix[:, 1] - kf.cam.cy) / kf.cam.fy], -1)
+            origins.append(o)
+            dirs.append(d)
+            rgb_gt.append(kf.rgb.reshape(-1, 3)[flat])
+            depth_gt.append(z * torch.sqrt(1.0 + (d_cam * d_cam).sum(-1)))
+        o, d = torch.cat(origins).to(c.device), torch.cat(dirs).to(c.device)
+        rgb_gt, depth_gt = torch.cat(rgb_gt).to(c.device), torch.cat(depth_gt).to(c.device)
+        t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, generator=g).to(c.device)
+        out = render_rays(s.field, o, d, t)
+        loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)
+        self._optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self._optimizer.step()
+        self.iterations += 1
+        return loss.item()
+
+    def submap_for(self, T_world_cam: torch.Tensor) -> Submap:
+        """The submap whose centre is nearest to the point the camera looks at."""
+        T = T_world_cam.to(torch.float64)
+        look = T[:3, 3] + self.cfg.half_extent_m * T[:3, 2]
+        return min(self.submaps, key=lambda s: float(torch.linalg.norm(s.bounds_center_world() - look)))
+
+    @torch.no_grad()
+    def render(self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``."""
+        s = self.submap_for(T_world_cam)
+        c = self.cfg
+        pix = pixel_grid(cam)
+        o, d = camera_rays(s.T_submap(T_world_cam).to(torch.float32), cam, pix)
+        rgb, depth = [], []
+        for i in range(0, len(pix), chunk):
+            oo, dd = o[i : i + chunk].to(c.device), d[i : i + chunk].to(c.device)
+            # Coarse pass for where the surface is, then the training-time sample layout around it.
+            t = sample_depths(len(oo), c.samples, c.near_m, c.far_m, perturb=False).to(c.device)
+            coarse = render_rays(s.field, oo, dd, t)
+            guess = torch.where(coarse.opacity > 0.5, coarse.depth / coarse.opacity.clamp_min(1e-6), 0.0)
+            t = sample_depths(len(oo), c.samples, c.near_m, c.far_m, depth=guess, perturb=False).to(c.device)
+            out = render_rays(s.field, oo, dd, t)
+            rgb.append(out.rgb.cpu())
+            d_cam = (pix[i : i + chunk] - torch.tensor([cam.cx, cam.cy])) / torch.tensor([cam.fx, cam.fy])
+            depth.append(out.depth.cpu() / torch.sqrt(1.0 + (d_cam * d_cam).sum(-1)))
+        return torch.cat(rgb).reshape(cam.height, cam.width, 3), torch.cat(depth).reshape(cam.height, cam.width)

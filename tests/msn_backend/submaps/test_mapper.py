@@ -1,0 +1,52 @@
+"""The progressive mapper on a synthetic RGB-D scene (small planes, few rays)."""
+
+import torch
+
+from msn_backend.submaps.field import FieldConfig
+from msn_backend.submaps.mapper import MapKeyframe, Mapper, MapperConfig
+from msn_backend.submaps.render import camera_rays, pixel_grid
+from msn_backend.submaps.submap import AllocationReason, SubmapState
+from tests.msn_backend.submaps.test_submaps import CAM, pose, sphere_scene
+
+SMALL = MapperConfig(field=FieldConfig(resolution=32, channels=8, frequencies=2), rays=256, samples=16, far_m=6.0)
+
+
+def rgbd(T_world_cam: torch.Tensor) -> MapKeyframe:
+    """Ray-cast the sphere scene: colour and camera-z depth images."""
+    pix = pixel_grid(CAM)
+    o, d = camera_rays(T_world_cam.float(), CAM, pix)
+    rgb, t = sphere_scene(o, d)
+    z = t * (d @ T_world_cam[:3, :3].float())[:, 2]  # distance along the ray -> camera z
+    return rgb.reshape(CAM.height, CAM.width, 3), z.reshape(CAM.height, CAM.width)
+
+
+def keyframe(i, T):
+    rgb, depth = rgbd(T)
+    return MapKeyframe(kf_id=i, rgb=rgb, depth=depth, T_world_cam=T, cam=CAM)
+
+
+def test_a_new_submap_opens_past_delta_dist_and_the_old_one_freezes():
+    mapper = Mapper(SMALL)
+    assert mapper.add_keyframe(keyframe(0, pose())) is AllocationReason.FIRST
+    assert mapper.add_keyframe(keyframe(1, pose(0.0, (0.5, 0.0, 0.0)))) is None
+    assert mapper.add_keyframe(keyframe(2, pose(0.0, (1.9, 0.0, 0.0)))) is None
+    assert mapper.add_keyframe(keyframe(3, pose(0.0, (2.1, 0.0, 0.0)))) is AllocationReason.DISTANCE
+    first, second = mapper.submaps
+    assert first.state is SubmapState.FROZEN and second.state is SubmapState.ACTIVE
+    assert first.keyframes == [0, 1, 2] and second.keyframes == [3]
+    assert not any(p.requires_grad for p in first.field.parameters())
+
+
+def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
+    mapper = Mapper(SMALL)
+    for i, x in enumerate([0.0, 0.2, 0.4]):
+        mapper.add_keyframe(keyframe(i, pose(0.05 * i, (x, 0.0, 0.0))))
+    losses = [mapper.train_step() for _ in range(120)]
+    assert sum(losses[-10:]) < 0.5 * sum(losses[:10])
+    T_cam = pose(0.1, (0.3, 0.0, 0.0))
+    rgb, depth = mapper.render(T_cam, CAM)
+    delta = pose(0.7, (3.0, -1.0, 2.0))  # a loop closure moves the anchor keyframe and everything on it
+    mapper.reanchor({0: delta @ mapper.keyframes[0].T_world_cam})
+    assert len(mapper.submaps) == 1
+    rgb2, depth2 = mapper.render(delta @ T_cam, CAM)
+    assert torch.allclose(rgb, rgb2, atol=1e-4) and torch.allclose(depth, depth2, atol=1e-3)
