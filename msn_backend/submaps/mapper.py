@@ -26,14 +26,17 @@ from msn_backend.submaps.submap import (
 @dataclass(frozen=True)
 class MapperConfig:
     field: FieldConfig = field(default_factory=FieldConfig)
-    half_extent_m: float = 2.5
+    half_extent_m: float = 2.0
     """Half size of a submap's bounds, centred ``half_extent_m`` in front of its anchor camera."""
     rays: int = 1024
     samples: int = 32
     near_m: float = 0.1
-    far_m: float = 8.0
+    far_m: float = 4.0
+    """Indoor default (the living-room frames see 0.9-3.3 m); stratified samples beyond the scene are wasted,
+    on those frames far 8 m cost 5 dB at the same budget. Outdoor scenes need more (contraction covers it)."""
     lr: float = 1e-2
-    depth_weight: float = 0.1
+    depth_weight: float = 1.0
+    """Weight of the metric depth L1 against the photometric L2 (1.0 beat 0.1 by 0.9 dB in a 60 s test)."""
     delta_dist: float = 2.0
     delta_vis: float = 0.6
     device: str = "cpu"
@@ -59,6 +62,9 @@ class Mapper:
         self._optimizer: torch.optim.Optimizer | None = None
         self._generator = torch.Generator().manual_seed(seed)
         self._seed = seed
+        self._version = 0  # bumped whenever keyframes or poses change, so the stacked batch source is rebuilt
+        self._source_key: tuple | None = None
+        self._source: dict[str, torch.Tensor] = {}
         self.iterations = 0
 
     @property
@@ -68,6 +74,7 @@ class Mapper:
     def add_keyframe(self, kf: MapKeyframe) -> AllocationReason | None:
         """Register a keyframe; opens a new submap (freezing the active one) when the paper's trigger fires."""
         self.keyframes[kf.kf_id] = kf
+        self._version += 1
         active = self.active
         share = 1.0
         if active is not None:
@@ -92,6 +99,7 @@ class Mapper:
 
     def reanchor(self, T_world_anchor: dict[int, torch.Tensor]) -> None:
         """A new graph estimate: submaps follow their anchor keyframe, keyframes take their new poses."""
+        self._version += 1
         for kf_id, T in T_world_anchor.items():
             if kf_id in self.keyframes:
                 self.keyframes[kf_id].T_world_cam = T.to(torch.float64)
@@ -99,30 +107,42 @@ class Mapper:
             if s.anchor_key in T_world_anchor:
                 s.reanchor(T_world_anchor[s.anchor_key])
 
+    def _batch_source(self, s: Submap) -> dict[str, torch.Tensor]:
+        """The submap's keyframes stacked once (images, poses in the submap frame); rebuilt when they change."""
+        key = (s.id, self._version)
+        if self._source_key != key:
+            kfs = [self.keyframes[k] for k in s.keyframes]
+            cam = kfs[0].cam
+            if any(kf.cam != cam or kf.depth.shape != kfs[0].depth.shape for kf in kfs):
+                raise ValueError("keyframes of one submap must share intrinsics and image size")
+            self._source = {
+                "rgb": torch.stack([kf.rgb.reshape(-1, 3) for kf in kfs]),
+                "depth": torch.stack([kf.depth.reshape(-1) for kf in kfs]),
+                "T_submap_cam": torch.stack([s.T_submap(kf.T_world_cam) for kf in kfs]).to(torch.float32),
+            }
+            self._source_key = key
+        return self._source
+
     def train_step(self) -> float:
         """One optimisation step of the active submap on rays from its keyframes (poses in the submap frame)."""
         s = self.active
         c = self.cfg
         g = self._generator
-        ids = s.keyframes
-        pick = torch.randint(len(ids), (c.rays,), generator=g)
-        origins, dirs, rgb_gt, depth_gt = [], [], [], []
-        for j in pick.unique().tolist():
-            kf = self.keyframes[ids[j]]
-            n = int((pick == j).sum())
-            h, w = kf.depth.shape
-            flat = torch.randint(h * w, (n,), generator=g)
-            pix = torch.stack([(flat % w).float(), (flat // w).float()], dim=-1)  # OpenCV: centres at integers
-            o, d = camera_rays(s.T_submap(kf.T_world_cam).to(torch.float32), kf.cam, pix)
-            z = kf.depth.reshape(-1)[flat]
-            # Sensor depth is camera-z; along the ray it is longer by 1 / cos(angle to the optical axis).
-            d_cam = torch.stack([(pix[:, 0] - kf.cam.cx) / kf.cam.fx, (pix[:, 1] - kf.cam.cy) / kf.cam.fy], -1)
-            origins.append(o)
-            dirs.append(d)
-            rgb_gt.append(kf.rgb.reshape(-1, 3)[flat])
-            depth_gt.append(z * torch.sqrt(1.0 + (d_cam * d_cam).sum(-1)))
-        o, d = torch.cat(origins).to(c.device), torch.cat(dirs).to(c.device)
-        rgb_gt, depth_gt = torch.cat(rgb_gt).to(c.device), torch.cat(depth_gt).to(c.device)
+        src = self._batch_source(s)
+        cam = self.keyframes[s.keyframes[0]].cam
+        n_kf, n_px = src["depth"].shape
+        kf = torch.randint(n_kf, (c.rays,), generator=g)
+        flat = torch.randint(n_px, (c.rays,), generator=g)
+        u, v = (flat % cam.width).float(), (flat // cam.width).float()  # OpenCV: pixel centres at integers
+        d_cam = torch.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, torch.ones_like(u)], dim=-1)
+        ray_len = d_cam.norm(dim=-1)
+        T = src["T_submap_cam"][kf]
+        dirs = torch.einsum("nij,nj->ni", T[:, :3, :3], d_cam / ray_len[:, None])
+        origins = T[:, :3, 3]
+        rgb_gt = src["rgb"][kf, flat]
+        depth_gt = src["depth"][kf, flat] * ray_len  # sensor depth is camera-z; along the ray it is longer
+        o, d = origins.to(c.device), dirs.to(c.device)
+        rgb_gt, depth_gt = rgb_gt.to(c.device), depth_gt.to(c.device)
         t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, generator=g).to(c.device)
         out = render_rays(s.field, o, d, t)
         loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)

@@ -8,7 +8,9 @@ from msn_backend.submaps.render import camera_rays, pixel_grid
 from msn_backend.submaps.submap import AllocationReason, SubmapState
 from tests.msn_backend.submaps.test_submaps import CAM, pose, sphere_scene
 
-SMALL = MapperConfig(field=FieldConfig(resolution=32, channels=8, frequencies=2), rays=256, samples=16, far_m=6.0)
+SMALL = MapperConfig(
+    field=FieldConfig(resolution=32, channels=8, frequencies=2), rays=256, samples=16, far_m=6.0, half_extent_m=2.5
+)
 
 
 def rgbd(T_world_cam: torch.Tensor) -> MapKeyframe:
