@@ -79,6 +79,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
         return 0
     from frontends.graph_stream import BackendUnavailable, stream_batches_to_backend
 
+    if args.outliers > 0:
+        print(
+            "note: the false loops arrive as verified RelativePose loops; a backend with the default config trusts "
+            "those (robust kernel only). Serve with --config configs/loops.yaml to send them through every layer.",
+            file=sys.stderr,
+        )
     update, bar = progress_bar("keyframes")
     try:
         with bar:
