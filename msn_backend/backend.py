@@ -88,6 +88,9 @@ class KeyframeState:
     key: int
     stamp_ns: int
     T_world_cam: schema.Pose
+    descriptor: np.ndarray | None = None
+    """Only between validation and the loop closer (see Backend._propose_loops)."""
+    features: FeatureSet | None = None
 
 
 class SeqTracker:
@@ -347,8 +350,8 @@ class Backend:
         origin = Origin(msg.source, msg.seq, type(msg).__name__, msg.robot)
         proposed: list[Loop] = []
         if isinstance(msg, Keyframe) and keyframe is not None:
-            descriptor = msg.descriptor.to_numpy() if msg.descriptor is not None else None
-            features = FeatureSet.from_msg(msg.features, msg.intrinsics) if msg.features is not None else None
+            descriptor, features = keyframe.descriptor, keyframe.features
+            keyframe.descriptor = keyframe.features = None  # the closer keeps them; the registry stays small
             proposed = self.loops.add_keyframe(
                 msg.robot, msg.id, keyframe.key, descriptor, features, origin, self.keys.pose
             )
@@ -473,6 +476,18 @@ class Backend:
                 raise InputRejected(msg, "id", f"keyframe {msg.robot}/{msg.id} already exists with different content")
             key = self.keys.pose(msg.robot, msg.id)
             kf = KeyframeState(msg.robot, msg.id, key, msg.stamp_ns, msg.T_world_cam)
+            # What loop closure will need from it, checked now: nothing may fail after the message is journaled.
+            try:
+                if msg.descriptor is not None:
+                    kf.descriptor = msg.descriptor.to_numpy()
+                    self.loops.index.check(kf.descriptor)
+            except ValueError as exc:
+                raise InputRejected(msg, "descriptor", str(exc)) from None
+            try:
+                if msg.features is not None:
+                    kf.features = FeatureSet.from_msg(msg.features, msg.intrinsics)
+            except ValueError as exc:
+                raise InputRejected(msg, "features", str(exc)) from None
             records = []
             if msg.robot not in self._robots_with_prior:
                 # The first keyframe of each robot fixes its gauge: tightly for the first robot, weakly for

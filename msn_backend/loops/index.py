@@ -35,6 +35,15 @@ class DescriptorIndex:
     def __len__(self) -> int:
         return self.size
 
+    def check(self, descriptor: np.ndarray) -> None:
+        """Raise ValueError for a descriptor the index could not take (so a caller can refuse it up front)."""
+        d = np.asarray(descriptor, dtype=np.float32).ravel()
+        if self.dim is not None and d.size != self.dim:
+            raise ValueError(f"descriptor has {d.size} dimensions, the index holds {self.dim}")
+        norm = float(np.linalg.norm(d))
+        if not np.isfinite(norm) or norm == 0.0:
+            raise ValueError("descriptor must be finite and non-zero")
+
     def _check(self, descriptor: np.ndarray) -> np.ndarray:
         d = np.asarray(descriptor, dtype=np.float32).ravel()
         if self.dim is None:

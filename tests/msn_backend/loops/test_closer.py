@@ -1,6 +1,7 @@
 """The rejection layers end to end through the Backend (real GTSAM, no transport)."""
 
 import gtsam
+import msgspec
 import numpy as np
 import pytest
 
@@ -184,3 +185,22 @@ def test_inter_robot_loops_join_two_trajectories(gated):
         T_r2 = est.atPose3(backend.keys.pose("r1", i - 20)).compose(gt[i - 20].between(gt[i]))
         assert np.linalg.norm(T_r2.translation() - est.atPose3(backend.keys.pose("r2", i)).translation()) < 0.2
     assert max(gap(i) for i in range(40)) < 1.5  # the rest, apart by the two robots' independent drift
+
+
+def test_unusable_descriptors_are_rejected_before_anything_is_kept(cfg):
+    from msn_backend.backend import InputRejected
+    from msn_backend.schema import Array
+
+    robot = Robot()
+    backend = Backend.create(cfg, None, workers=False)
+    good = msgspec.structs.replace(
+        robot.keyframe(0, gtsam.Pose3()), descriptor=Array.from_numpy(np.ones(8, np.float32))
+    )
+    backend.submit(good)
+    for i, (d, why) in enumerate([(np.zeros(8, np.float32), "non-zero"), (np.ones(9, np.float32), "dimensions")]):
+        bad = msgspec.structs.replace(robot.keyframe(1 + i, gtsam.Pose3()), descriptor=Array.from_numpy(d))
+        with pytest.raises(InputRejected, match=why):
+            backend.submit(bad)
+    backend.submit(robot.keyframe(3, gtsam.Pose3()))  # valid input after the bad one is still taken
+    assert sorted(i for _, i in backend.keyframes) == [0, 3]
+    assert backend.stats.rejected == 2 and backend.loops.index.size == 1
