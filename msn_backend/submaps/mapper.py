@@ -30,6 +30,12 @@ class MapperConfig:
     """Half size of a submap's bounds, centred ``half_extent_m`` in front of its anchor camera."""
     rays: int = 1024
     samples: int = 32
+    render_samples: int = 32
+    """Samples of the coarse rendering pass (the fine pass uses ``samples`` around the surface it found)."""
+    depth_band: float = 0.1
+    """Half of the samples fall within this relative band around the measured (or found) depth."""
+    mlp_lr: float | None = None
+    """Learning rate of the MLP (None: ``lr``, as the planes)."""
     near_m: float = 0.1
     far_m: float = 4.0
     """Indoor default (the living-room frames see 0.9-3.3 m); stratified samples beyond the scene are wasted,
@@ -95,7 +101,9 @@ class Mapper:
         f = TriPlaneField(c.field, center=torch.tensor([0.0, 0.0, c.half_extent_m]), half_extent=c.half_extent_m)
         f = f.to(c.device)
         self.submaps.append(Submap(len(self.submaps), anchor.kf_id, anchor.T_world_cam.clone(), f))
-        self._optimizer = torch.optim.Adam(f.parameters(), lr=c.lr)
+        self._optimizer = torch.optim.Adam(
+            [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr or c.lr}]
+        )
 
     def reanchor(self, T_world_anchor: dict[int, torch.Tensor]) -> None:
         """A new graph estimate: submaps follow their anchor keyframe, keyframes take their new poses."""
@@ -143,7 +151,8 @@ class Mapper:
         depth_gt = src["depth"][kf, flat] * ray_len  # sensor depth is camera-z; along the ray it is longer
         o, d = origins.to(c.device), dirs.to(c.device)
         rgb_gt, depth_gt = rgb_gt.to(c.device), depth_gt.to(c.device)
-        t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, generator=g).to(c.device)
+        t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, depth_band=c.depth_band, generator=g)
+        t = t.to(c.device)
         out = render_rays(s.field, o, d, t)
         loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)
         self._optimizer.zero_grad(set_to_none=True)
@@ -169,10 +178,12 @@ class Mapper:
         for i in range(0, len(pix), chunk):
             oo, dd = o[i : i + chunk].to(c.device), d[i : i + chunk].to(c.device)
             # Coarse pass for where the surface is, then the training-time sample layout around it.
-            t = sample_depths(len(oo), c.samples, c.near_m, c.far_m, perturb=False).to(c.device)
+            t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(c.device)
             coarse = render_rays(s.field, oo, dd, t)
             guess = torch.where(coarse.opacity > 0.5, coarse.depth / coarse.opacity.clamp_min(1e-6), 0.0)
-            t = sample_depths(len(oo), c.samples, c.near_m, c.far_m, depth=guess, perturb=False).to(c.device)
+            t = sample_depths(
+                len(oo), c.samples, c.near_m, c.far_m, depth=guess, depth_band=c.depth_band, perturb=False
+            ).to(c.device)
             out = render_rays(s.field, oo, dd, t)
             rgb.append(out.rgb.cpu())
             d_cam = (pix[i : i + chunk] - torch.tensor([cam.cx, cam.cy])) / torch.tensor([cam.fx, cam.fy])
