@@ -8,6 +8,7 @@ the graph. Only the active submap trains; older ones are frozen (and, later, off
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 
@@ -45,6 +46,8 @@ class MapperConfig:
     """Weight of the metric depth L1 against the photometric L2 (1.0 beat 0.1 by 0.9 dB in a 60 s test)."""
     delta_dist: float = 2.0
     delta_vis: float = 0.6
+    max_resident_frozen: int = 4
+    """Frozen submaps kept in memory; older ones are offloaded to the store (when there is one)."""
     device: str = "cpu"
 
 
@@ -60,9 +63,18 @@ class MapKeyframe:
     cam: Pinhole
 
 
+class SubmapStore(Protocol):
+    """Where frozen submaps go when memory is over budget (``msn_backend.storage.submaps`` on disk)."""
+
+    def save(self, submap: Submap) -> object: ...
+    def load_field(self, submap_id: int, device: str = "cpu") -> TriPlaneField: ...
+
+
 class Mapper:
-    def __init__(self, cfg: MapperConfig, seed: int = 0):
+    def __init__(self, cfg: MapperConfig, seed: int = 0, store: SubmapStore | None = None):
         self.cfg = cfg
+        self.store = store
+        self._recent: list[int] = []  # frozen resident submap ids, least recently used first
         self.submaps: list[Submap] = []
         self.keyframes: dict[int, MapKeyframe] = {}
         self._optimizer: torch.optim.Optimizer | None = None
@@ -91,6 +103,7 @@ class Mapper:
             if active is not None:
                 active.state = SubmapState.FROZEN
                 active.field.requires_grad_(False)
+                self._touch(active)
             self._open(kf)
         self.active.keyframes.append(kf.kf_id)
         return reason
@@ -161,11 +174,37 @@ class Mapper:
         self.iterations += 1
         return loss.item()
 
+    def _touch(self, s: Submap) -> None:
+        """Mark a frozen submap as just used; offload the least recently used beyond the budget."""
+        if s.id in self._recent:
+            self._recent.remove(s.id)
+        self._recent.append(s.id)
+        while self.store is not None and len(self._recent) > self.cfg.max_resident_frozen:
+            old = self.submaps[self._recent.pop(0)]
+            self.store.save(old)
+            old.field = None
+            old.state = SubmapState.OFFLOADED
+
+    def resident(self, submap_id: int) -> Submap:
+        """The submap with its field in memory (reloaded from the store if it was offloaded)."""
+        s = self.submaps[submap_id]
+        if s.state is SubmapState.OFFLOADED:
+            s.field = self.store.load_field(s.id, self.cfg.device)
+            s.state = SubmapState.FROZEN
+        if s.state is SubmapState.FROZEN:
+            self._touch(s)
+        return s
+
     def submap_for(self, T_world_cam: torch.Tensor) -> Submap:
-        """The submap whose centre is nearest to the point the camera looks at."""
+        """The submap whose bounds' centre is nearest to the point the camera looks at (made resident)."""
         T = T_world_cam.to(torch.float64)
         look = T[:3, 3] + self.cfg.half_extent_m * T[:3, 2]
-        return min(self.submaps, key=lambda s: float(torch.linalg.norm(s.bounds_center_world() - look)))
+        half = self.cfg.half_extent_m  # every submap's bounds sit half_extent in front of its anchor camera
+        best = min(
+            self.submaps,
+            key=lambda s: float(torch.linalg.norm(s.T_world_submap[:3, 3] + half * s.T_world_submap[:3, 2] - look)),
+        )
+        return self.resident(best.id)
 
     @torch.no_grad()
     def render(self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:

@@ -41,10 +41,6 @@ class Submap:
         """The submap's centre for allocation: its anchor camera's position (it is built around that path)."""
         return self.T_world_submap[:3, 3]
 
-    def bounds_center_world(self) -> torch.Tensor:
-        """Centre of the field's bounds (which extend in front of the anchor camera)."""
-        c = self.field.center.to(torch.float64) if self.field is not None else torch.zeros(3, dtype=torch.float64)
-        return self.T_world_submap[:3, :3] @ c + self.T_world_submap[:3, 3]
 
     def reanchor(self, T_world_submap: torch.Tensor) -> None:
         """A new graph estimate of the anchor: the field follows, unchanged."""

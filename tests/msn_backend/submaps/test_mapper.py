@@ -1,7 +1,10 @@
 """The progressive mapper on a synthetic RGB-D scene (small planes, few rays)."""
 
+import dataclasses
+
 import torch
 
+from msn_backend.storage.submaps import SubmapStore
 from msn_backend.submaps.field import FieldConfig
 from msn_backend.submaps.mapper import MapKeyframe, Mapper, MapperConfig
 from msn_backend.submaps.render import camera_rays, pixel_grid
@@ -52,3 +55,24 @@ def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
     assert len(mapper.submaps) == 1
     rgb2, depth2 = mapper.render(delta @ T_cam, CAM)
     assert torch.allclose(rgb, rgb2, atol=1e-4) and torch.allclose(depth, depth2, atol=1e-3)
+
+
+def test_offloaded_submaps_reload_to_the_same_render_and_memory_stays_bounded(tmp_path):
+    cfg = dataclasses.replace(SMALL, max_resident_frozen=1)
+    mapper = Mapper(cfg, store=SubmapStore(tmp_path))
+    for i in range(5):  # five submaps, 3 m apart: each keyframe opens a new one
+        mapper.add_keyframe(keyframe(i, pose(0.0, (3.0 * i, 0.0, 0.0))))
+        for _ in range(5):
+            mapper.train_step()
+    assert len(mapper.submaps) == 5
+    states = [s.state for s in mapper.submaps]
+    assert states == [SubmapState.OFFLOADED] * 3 + [SubmapState.FROZEN, SubmapState.ACTIVE]
+    assert sum(s.field is not None for s in mapper.submaps) == 2  # the budget, whatever the map's length
+    assert sorted(p.name for p in (tmp_path / "submaps").iterdir()) == ["000000", "000001", "000002"]
+
+    into_3 = pose(0.0, (9.1, 0.0, 0.0))  # looks into submap 3, frozen and still in memory
+    rgb, depth = mapper.render(into_3, CAM)
+    mapper.render(pose(0.0, (0.1, 0.0, 0.0)), CAM)  # submap 0 comes back from disk; 3 makes room for it
+    assert mapper.submaps[0].state is SubmapState.FROZEN and mapper.submaps[3].state is SubmapState.OFFLOADED
+    rgb2, depth2 = mapper.render(into_3, CAM)  # submap 3 reloaded from its files
+    assert torch.equal(rgb, rgb2) and torch.equal(depth, depth2)

@@ -1,0 +1,55 @@
+"""Frozen submaps on disk: ``<root>/submaps/<id>/field.safetensors`` + ``meta.json`` (no pickle anywhere)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from msn_backend.submaps.field import FieldConfig, TriPlaneField
+from msn_backend.submaps.submap import Submap
+
+FIELD = "field.safetensors"
+META = "meta.json"
+
+
+class SubmapStore:
+    def __init__(self, root: str | Path):
+        self.root = Path(root) / "submaps"
+
+    def path(self, submap_id: int) -> Path:
+        return self.root / f"{submap_id:06d}"
+
+    def save(self, submap: Submap) -> Path:
+        """Write weights and metadata; the files are complete before they are renamed into place."""
+        f = submap.field
+        target = self.path(submap.id)
+        target.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in f.state_dict().items()}
+        save_file(tensors, str(target / (FIELD + ".tmp")))
+        (target / (FIELD + ".tmp")).replace(target / FIELD)
+        meta = {
+            "id": submap.id,
+            "anchor_key": submap.anchor_key,
+            "T_world_submap": submap.T_world_submap.tolist(),
+            "keyframes": submap.keyframes,
+            "field": dataclasses.asdict(f.cfg),
+            "center": f.center.tolist(),
+            "half_extent": float(f.half_extent),
+        }
+        (target / (META + ".tmp")).write_text(json.dumps(meta, indent=1))
+        (target / (META + ".tmp")).replace(target / META)
+        return target
+
+    def load_field(self, submap_id: int, device: str = "cpu") -> TriPlaneField:
+        target = self.path(submap_id)
+        if not (target / FIELD).is_file():
+            raise FileNotFoundError(f"{target / FIELD}: submap {submap_id} was never offloaded here")
+        meta = json.loads((target / META).read_text())
+        f = TriPlaneField(FieldConfig(**meta["field"]), torch.tensor(meta["center"]), meta["half_extent"])
+        f.load_state_dict(load_file(str(target / FIELD), device=device))
+        f.requires_grad_(False)
+        return f.to(device)
