@@ -30,25 +30,37 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def cmd_graph(args: argparse.Namespace) -> int:
     """Stream a pose-graph file to a running backend as a robot would, then wait for the last ack."""
-    from frontends.graph_stream import BackendUnavailable, stream_to_backend
+    from frontends.graph_stream import stream_to_backend
 
-    update, bar = progress_bar("poses")
-    try:
-        with bar:
-            summary = stream_to_backend(
-                args.path,
-                args.connect,
-                robot=args.robot,
-                source=args.source,
-                rate_hz=args.rate,
-                timeout_s=args.timeout,
-                progress=update,
-            )
-    except BackendUnavailable as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    summary = _streamed(
+        "poses",
+        lambda update: stream_to_backend(
+            args.path,
+            args.connect,
+            robot=args.robot,
+            source=args.source,
+            rate_hz=args.rate,
+            timeout_s=args.timeout,
+            progress=update,
+        ),
+    )
+    if summary is None:
         return 1
     print(json.dumps(summary))
     return 0 if summary["all_acked"] else 1
+
+
+def _streamed(label: str, send) -> dict | None:
+    """Run ``send(progress)`` under a progress bar; None (reported on stderr) when no backend answered."""
+    from frontends.graph_stream import BackendUnavailable
+
+    update, bar = progress_bar(label)
+    try:
+        with bar:
+            return send(update)
+    except BackendUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
 
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -77,7 +89,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(json.dumps(summary))
         return 0
-    from frontends.graph_stream import BackendUnavailable, stream_batches_to_backend
+    from frontends.graph_stream import stream_batches_to_backend
 
     if args.outliers > 0:
         print(
@@ -85,20 +97,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "those (robust kernel only). Serve with --config configs/loops.yaml to send them through every layer.",
             file=sys.stderr,
         )
-    update, bar = progress_bar("keyframes")
-    try:
-        with bar:
-            sent = stream_batches_to_backend(
-                batches,
-                args.connect or [DEFAULT_CONNECT],
-                robot=args.robot,
-                source=source,
-                rate_hz=args.rate,
-                timeout_s=args.timeout,
-                progress=update,
-            )
-    except BackendUnavailable as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    sent = _streamed(
+        "keyframes",
+        lambda update: stream_batches_to_backend(
+            batches,
+            args.connect or [DEFAULT_CONNECT],
+            robot=args.robot,
+            source=source,
+            rate_hz=args.rate,
+            timeout_s=args.timeout,
+            progress=update,
+        ),
+    )
+    if sent is None:
         return 1
     summary.update({k: sent[k] for k in ("all_acked", "acked_seq", "resent", "send_s", "total_s", "msgs_per_s")})
     print(json.dumps(summary))

@@ -29,6 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from factors.builders import quaternions_xyzw
 from msn_backend.schema import Intrinsics, Keyframe, Pose
 
 PRIMESENSE = Intrinsics(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -116,27 +117,11 @@ def _check_rigid(T: np.ndarray, where: str, tol: float) -> None:
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
     """Unit quaternion [qx, qy, qz, qw] with qw >= 0, of the rotation nearest to ``R``.
 
-    The SVD projection absorbs print rounding; Shepperd's branch on the largest diagonal term avoids dividing by a
-    near-zero value for rotations near 180 degrees, where the naive trace formula loses all precision.
+    The SVD projection absorbs print rounding; the conversion itself is the shared Shepperd one, stable near 180
+    degrees.
     """
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    tr = np.trace(R)
-    i = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
-    if i == 0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    elif i == 1:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
-        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif i == 2:
-        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))
-        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q) / np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    return quaternions_xyzw(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt)[0]
 
 
 def rotation_from_quaternion(q: np.ndarray | list[float]) -> np.ndarray:

@@ -347,6 +347,12 @@ class Backend:
 
     def _propose_loops(self, msg: schema.InboundMessage, keyframe: KeyframeState | None) -> None:
         """Hand loop evidence to the closer: place recognition for a keyframe, or a front-end's loop."""
+        frontend_loop = isinstance(msg, RelativePose) and msg.kind is RelativeKind.LOOP
+        if frontend_loop and self.cfg.loops.trust_frontend_loops:
+            self.stats.loops_since_refinement += 1
+            return
+        if isinstance(msg, (RelativePose, PosePrior)) and not frontend_loop:
+            return  # odometry and priors, the hot path of every stream, carry no loop evidence
         origin = Origin(msg.source, msg.seq, type(msg).__name__, msg.robot)
         proposed: list[Loop] = []
         if isinstance(msg, Keyframe) and keyframe is not None:
@@ -355,10 +361,7 @@ class Backend:
             proposed = self.loops.add_keyframe(
                 msg.robot, msg.id, keyframe.key, descriptor, features, origin, self.keys.pose
             )
-        elif isinstance(msg, RelativePose) and msg.kind is RelativeKind.LOOP:
-            if self.cfg.loops.trust_frontend_loops:
-                self.stats.loops_since_refinement += 1
-                return
+        elif isinstance(msg, RelativePose):
             (ra, ia), (rb, ib) = schema.endpoints(msg)
             cov = np.asarray(msg.covariance, dtype=float).reshape(6, 6)
             ka, kb = self.keys.pose(ra, ia), self.keys.pose(rb, ib)
@@ -410,7 +413,7 @@ class Backend:
             out = []
             for lp in accepted:
                 T_est = self.core.pose(lp.key_from).between(self.core.pose(lp.key_to))
-                out.append(gates.mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(lp.T_from_to)), lp.covariance))
+                out.append(gates.residual_d2(lp.T_from_to, lp.covariance, T_est))
             return out
 
         limit = self.cfg.loops.post_check_chi2

@@ -18,7 +18,7 @@ import numpy as np
 from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
 
-from factors.builders import between_record, msg_from_pose3, pose3_from_msg, to_gtsam
+from factors.builders import between_record, graph_from_records, msg_from_pose3, pose3_from_msg
 from factors.records import FactorKind, FactorRecord
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
@@ -44,25 +44,16 @@ def _matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
 
 
 def batch_solve(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
-    graph = gtsam.NonlinearFactorGraph()
-    for r in records:
-        graph.add(to_gtsam(r))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    return gtsam.LevenbergMarquardtOptimizer(graph_from_records(records), initial, params).optimize()
 
 
 def _gnc(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
     """GTSAM's graduated non-convexity over the whole graph; odometry and prior are known inliers."""
-    graph = gtsam.NonlinearFactorGraph()
-    known = []
-    for i, r in enumerate(records):
-        graph.add(to_gtsam(r))
-        if r.kind is not FactorKind.LOOP:
-            known.append(i)
     params = gtsam.GncLMParams()
-    params.setKnownInliers(known)
-    return gtsam.GncLMOptimizer(graph, initial, params).optimize()
+    params.setKnownInliers([i for i, r in enumerate(records) if r.kind is not FactorKind.LOOP])
+    return gtsam.GncLMOptimizer(graph_from_records(records), initial, params).optimize()
 
 
 def loop_record(i: int, lp: Loop, cfg: Config) -> FactorRecord:

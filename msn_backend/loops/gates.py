@@ -38,9 +38,14 @@ def mahalanobis_d2(error: np.ndarray, cov: np.ndarray) -> float:
         return float("inf")
 
 
+def residual_d2(z: gtsam.Pose3, cov: np.ndarray, T_est: gtsam.Pose3) -> float:
+    """Squared Mahalanobis distance between a measured T_a_b and an estimated one, under ``cov``."""
+    return mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(z)), cov)
+
+
 def gate_d2(z: gtsam.Pose3, cov_z: np.ndarray, T_est: gtsam.Pose3, cov_est: np.ndarray) -> float:
-    """Squared Mahalanobis distance between a measured T_a_b and the estimate's, with both uncertainties."""
-    return mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(z)), cov_z + cov_est)
+    """The same with both uncertainties: the measurement's and the estimate's."""
+    return residual_d2(z, cov_z + cov_est, T_est)
 
 
 def relative_covariance(T_a_b: gtsam.Pose3, cov_a: np.ndarray, cov_b: np.ndarray) -> np.ndarray:

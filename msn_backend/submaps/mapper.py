@@ -14,7 +14,7 @@ import torch
 
 from msn_backend.submaps.field import FieldConfig, TriPlaneField
 from msn_backend.submaps.losses import depth_l1, photometric_l2
-from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, render_rays, sample_depths
+from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, ray_z_scale, render_rays, sample_depths
 from msn_backend.submaps.submap import (
     AllocationReason,
     Submap,
@@ -154,14 +154,10 @@ class Mapper:
         n_kf, n_px = src["depth"].shape
         kf = torch.randint(n_kf, (c.rays,), generator=g)
         flat = torch.randint(n_px, (c.rays,), generator=g)
-        u, v = (flat % cam.width).float(), (flat // cam.width).float()  # OpenCV: pixel centres at integers
-        d_cam = torch.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, torch.ones_like(u)], dim=-1)
-        ray_len = d_cam.norm(dim=-1)
-        T = src["T_submap_cam"][kf]
-        dirs = torch.einsum("nij,nj->ni", T[:, :3, :3], d_cam / ray_len[:, None])
-        origins = T[:, :3, 3]
+        pix = torch.stack([(flat % cam.width).float(), (flat // cam.width).float()], dim=-1)  # OpenCV centres
+        origins, dirs = camera_rays(src["T_submap_cam"][kf], cam, pix)
         rgb_gt = src["rgb"][kf, flat]
-        depth_gt = src["depth"][kf, flat] * ray_len  # sensor depth is camera-z; along the ray it is longer
+        depth_gt = src["depth"][kf, flat] / ray_z_scale(cam, pix)  # sensor depth is camera-z; the ray is longer
         o, d = origins.to(c.device), dirs.to(c.device)
         rgb_gt, depth_gt = rgb_gt.to(c.device), depth_gt.to(c.device)
         t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, depth_band=c.depth_band, generator=g)
@@ -225,6 +221,5 @@ class Mapper:
             ).to(c.device)
             out = render_rays(s.field, oo, dd, t)
             rgb.append(out.rgb.cpu())
-            d_cam = (pix[i : i + chunk] - torch.tensor([cam.cx, cam.cy])) / torch.tensor([cam.fx, cam.fy])
-            depth.append(out.depth.cpu() / torch.sqrt(1.0 + (d_cam * d_cam).sum(-1)))
+            depth.append(out.depth.cpu() * ray_z_scale(cam, pix[i : i + chunk]))
         return torch.cat(rgb).reshape(cam.height, cam.width, 3), torch.cat(depth).reshape(cam.height, cam.width)

@@ -34,8 +34,9 @@ def pixel_grid(cam: Pinhole, width: int | None = None, height: int | None = None
 
 
 def camera_rays(T_frame_cam: torch.Tensor, cam: Pinhole, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Origins and unit directions, in the frame of ``T_frame_cam`` (4x4), of rays through ``pixels`` (M, 2).
+    """Origins and unit directions, in the frame of ``T_frame_cam``, of rays through ``pixels`` (M, 2).
 
+    ``T_frame_cam`` is one 4x4 pose or (M, 4, 4), one per pixel (a training batch drawn from many keyframes).
     Camera convention: x right, y down, z forward (OpenCV). Rendered depth is the distance t along the ray; the
     camera-z depth of a pixel is ``t * d_cam.z`` (see :func:`ray_z_scale`).
     """
@@ -44,9 +45,9 @@ def camera_rays(T_frame_cam: torch.Tensor, cam: Pinhole, pixels: torch.Tensor) -
         [(pixels[:, 0] - cam.cx) / cam.fx, (pixels[:, 1] - cam.cy) / cam.fy, torch.ones_like(pixels[:, 0])], dim=-1
     )
     d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
-    dirs = d_cam @ T[:3, :3].T
-    origins = T[:3, 3].expand_as(dirs)
-    return origins, dirs
+    if T.dim() == 2:
+        return T[:3, 3].expand_as(d_cam), d_cam @ T[:3, :3].T
+    return T[:, :3, 3], torch.einsum("nij,nj->ni", T[:, :3, :3], d_cam)
 
 
 def ray_z_scale(cam: Pinhole, pixels: torch.Tensor) -> torch.Tensor:

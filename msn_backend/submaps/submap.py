@@ -41,7 +41,6 @@ class Submap:
         """The submap's centre for allocation: its anchor camera's position (it is built around that path)."""
         return self.T_world_submap[:3, 3]
 
-
     def reanchor(self, T_world_submap: torch.Tensor) -> None:
         """A new graph estimate of the anchor: the field follows, unchanged."""
         self.T_world_submap = T_world_submap.to(torch.float64).clone()
