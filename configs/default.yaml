@@ -115,12 +115,56 @@ tracking:
   tau_flow: 2.5
   # Keyframes in the tracker's local window (paper: N_local).
   n_local: 15
-# Neural submap allocation and distillation.
+# Neural submaps: allocation, fields, training, memory, distillation.
 submaps:
-  # Camera distance (m) from the active submap centre that opens a new submap.
+  # Tri-plane field and decoder of every submap.
+  field:
+    # Plane size N of the tri-plane (three N x N planes).
+    resolution: 128
+    # Feature channels C per plane.
+    channels: 16
+    # Width of the decoder MLP's hidden layers.
+    hidden: 32
+    # Hidden layers of the decoder MLP.
+    layers: 2
+    # Positional-encoding octaves of the contracted point.
+    frequencies: 4
+    # Share of each plane's width that the submap's bounds get; contraction maps the rest of space to the rim.
+    inner_fraction: 0.5
+  # Torch device the mapping node trains and renders on: cpu, cuda, cuda:N or auto.
+  device: cpu
+  # Camera distance (m) from the active submap's centre that opens a new submap.
   delta_dist: 2.0
   # Visible share of the active submap's keyframes below which a new one opens.
   delta_vis: 0.6
+  # Sigma (rad and m) of the tight factor tying a submap anchor to its keyframe.
+  anchor_sigma: 0.001
+  # Half size of a submap's bounds, centred this far in front of its anchor camera.
+  half_extent_m: 2.0
+  # Rays per training step.
+  rays: 1024
+  # Samples per training ray (and per ray of the fine rendering pass).
+  samples: 32
+  # Samples of the coarse rendering pass that finds the surface.
+  render_samples: 32
+  # Half of the samples fall within this relative band around the measured depth.
+  depth_band: 0.1
+  # Nearest sample distance along a ray (m).
+  near_m: 0.1
+  # Farthest stratified sample (m); indoor default, on the living room 8 m cost 5 dB at equal budget.
+  far_m: 4.0
+  # Adam learning rate of the planes.
+  lr: 0.01
+  # Adam learning rate of the decoder MLP.
+  mlp_lr: 0.01
+  # Weight of the metric depth L1 against the photometric L2.
+  depth_weight: 1.0
+  # Frozen submaps' fields kept in memory; beyond it the least recently used go to disk.
+  max_resident_mb: 128.0
+  # The previous submap teaches the active one on points in their overlap.
+  distill: true
+  # Overlap points per distillation step.
+  distill_points: 1024
   # Distillation weight on occupancy agreement (paper: omega_g).
   w_g: 1.0
   # Distillation weight on colour agreement (paper: omega_c).

@@ -195,9 +195,13 @@ def record_from_prior(record_id: int, msg: PosePrior, key: int) -> FactorRecord:
     )
 
 
-def anchor_record(record_id: int, key_kf: int, key_submap: int, T_kf_submap: Pose, covariance) -> FactorRecord:
+def anchor_record(
+    record_id: int, key_kf: int, key_submap: int, T_kf_submap: Pose, covariance, origin: Origin = NO_ORIGIN
+) -> FactorRecord:
     """Submap anchor: BetweenFactorPose3(x_k, s_m, T_k_m), tight."""
-    return between_record(record_id, FactorKind.SUBMAP_ANCHOR, key_kf, key_submap, T_kf_submap, covariance)
+    return between_record(
+        record_id, FactorKind.SUBMAP_ANCHOR, key_kf, key_submap, T_kf_submap, covariance, origin=origin
+    )
 
 
 def relation_record(record_id: int, key_i: int, key_j: int, T_i_j: Pose, covariance) -> FactorRecord:

@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 
 from factors.builders import (
+    anchor_record,
     array_from_pose3,
     between_record,
     msg_from_pose3,
@@ -58,6 +59,7 @@ from msn_backend.storage.journal import (
     RefinementEntry,
 )
 from msn_backend.storage.session import CONFIG, KeyframeInfo, LoopAudit, SessionDir, Snapshot
+from msn_backend.submaps.allocation import AllocationReason, Allocator
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +93,10 @@ class KeyframeState:
     descriptor: np.ndarray | None = None
     """Only between validation and the loop closer (see Backend._propose_loops)."""
     features: FeatureSet | None = None
+    submap: tuple[int, AllocationReason] | None = None
+    """The submap this keyframe opens (its anchor), decided when it is validated."""
+    intrinsics: schema.Intrinsics | None = None
+    """Only until the submap allocator has seen it (keyframes with images)."""
 
 
 class SeqTracker:
@@ -170,6 +176,9 @@ class Backend:
         self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
         self._joined: set[str] = set()  # robots tied to the first robot's map (their weak prior is gone)
         self._robot_links: set[tuple[str, str]] = set()
+        self._allocators: dict[str, Allocator] = {}  # per robot, for keyframes with images (neural submaps)
+        self.submap_anchors: dict[tuple[str, int], int] = {}
+        """(robot, submap id) -> its anchor keyframe id."""
         self._replaying = False
         self._flush_loops = False
         self._last_refine_start = -np.inf
@@ -326,7 +335,8 @@ class Backend:
         self.sources.setdefault(msg.source, msg.robot)
         if keyframe is not None:
             self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
-            if records:  # the gauge prior of a robot's first keyframe
+            self._allocate(keyframe)
+            if records and records[0].kind is FactorKind.PRIOR:  # the gauge prior of a robot's first keyframe
                 if self._robots_with_prior:
                     self._weak_priors[keyframe.robot] = records[0].id
                 else:
@@ -503,6 +513,7 @@ class Backend:
                 )
                 origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
                 records.append(prior_record(self._next_record_id, key, msg.T_world_cam, cov, origin=origin))
+            records += self._anchor_records(msg, kf, self._next_record_id + len(records))
             return records, kf
         if isinstance(msg, RelativePose):
             (ra, ia), (rb, ib) = schema.endpoints(msg)
@@ -520,6 +531,40 @@ class Backend:
             self._kf(msg, msg.match_robot or msg.robot, msg.match_id, "match_id")
             return [], None
         raise InputRejected(msg, "type", f"unsupported message type {type(msg).__name__}")
+
+    def _allocator(self, robot: str) -> Allocator:
+        if robot not in self._allocators:
+            c = self.cfg.submaps
+            self._allocators[robot] = Allocator(c.delta_dist, c.delta_vis, c.half_extent_m, c.far_m)
+        return self._allocators[robot]
+
+    def _anchor_records(self, msg: Keyframe, kf: KeyframeState, record_id: int) -> list[FactorRecord]:
+        """A keyframe with an image that opens a submap anchors it: the ``s`` node, tied by a tight factor.
+
+        Decided here, from the tracking poses of the robot's keyframes in arrival order, so a journal replay
+        makes the same submaps. Pose-only keyframes (a pose graph) never make submaps."""
+        if msg.rgb is None or msg.intrinsics is None:
+            return []
+        kf.intrinsics = msg.intrinsics
+        allocator = self._allocator(msg.robot)
+        reason = allocator.decide(msg.intrinsics, pose3_from_msg(msg.T_world_cam).matrix())
+        if reason is None:
+            return []
+        kf.submap = (allocator.count, reason)
+        sigma = self.cfg.submaps.anchor_sigma
+        identity = schema.Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
+        origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
+        key_submap = self.keys.submap(msg.robot, allocator.count)
+        return [anchor_record(record_id, kf.key, key_submap, identity, isotropic(sigma, sigma), origin=origin)]
+
+    def _allocate(self, kf: KeyframeState) -> None:
+        if kf.intrinsics is None:
+            return
+        decision = self._allocator(kf.robot).add(kf.id, kf.intrinsics, pose3_from_msg(kf.T_world_cam).matrix())
+        kf.intrinsics = None
+        assert (decision.reason is None) == (kf.submap is None)
+        if kf.submap is not None:
+            self.submap_anchors[(kf.robot, decision.submap_id)] = kf.id
 
     # -- graph updates ------------------------------------------------------------------------------------
 

@@ -12,26 +12,17 @@ import difflib
 import enum
 import types
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from factors.records import RobustKernelKind
+from msn_backend.configfields import doc, section
+from msn_backend.submaps.config import MapperConfig
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
-
-
-def doc(default: Any, text: str) -> Any:
-    """A dataclass field with a default and a one-line docstring."""
-    if isinstance(default, list | dict):
-        return field(default_factory=lambda d=default: type(d)(d), metadata={"doc": text})
-    return field(default=default, metadata={"doc": text})
-
-
-def section(cls: type, text: str) -> Any:
-    return field(default_factory=cls, metadata={"doc": text})
 
 
 class FsyncPolicy(enum.StrEnum):
@@ -153,14 +144,6 @@ class TrackingConfig:
 
 
 @dataclass
-class SubmapConfig:
-    delta_dist: float = doc(2.0, "Camera distance (m) from the active submap centre that opens a new submap.")
-    delta_vis: float = doc(0.6, "Visible share of the active submap's keyframes below which a new one opens.")
-    w_g: float = doc(1.0, "Distillation weight on occupancy agreement (paper: omega_g).")
-    w_c: float = doc(1.0, "Distillation weight on colour agreement (paper: omega_c).")
-
-
-@dataclass
 class ZenohConfig:
     prefix: str = doc("msn", "First segment of every key expression.")
     mode: str = doc("router", "Session mode of the backend: router (embedded) or client (existing routers).")
@@ -177,7 +160,7 @@ class Config:
     storage: StorageConfig = section(StorageConfig, "Journal, snapshots and session directory.")
     loops: LoopConfig = section(LoopConfig, "Loop closure: place recognition, verification, outlier rejection.")
     tracking: TrackingConfig = section(TrackingConfig, "Front-end tracking thresholds.")
-    submaps: SubmapConfig = section(SubmapConfig, "Neural submap allocation and distillation.")
+    submaps: MapperConfig = section(MapperConfig, "Neural submaps: allocation, fields, training, memory, distillation.")
     zenoh: ZenohConfig = section(ZenohConfig, "Zenoh transport (loopback only by default).")
 
 

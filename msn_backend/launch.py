@@ -21,8 +21,11 @@ def free_port() -> int:
 class BackendProcess:
     """``msn-backend serve`` as a child process, ended by its PID in :meth:`stop` (also from ``with``)."""
 
-    def __init__(self, run_dir: Path, port: int, *, resume: bool = False, config: Path | None = None):
-        self.run_dir, self.port, self.resume, self.config = run_dir, port, resume, config
+    def __init__(
+        self, run_dir: Path, port: int, *, resume: bool = False, config: Path | None = None, mapping: bool = False
+    ):
+        """``mapping=False`` (pose-graph tests and benchmarks) starts no mapping node, so no torch process."""
+        self.run_dir, self.port, self.resume, self.config, self.mapping = run_dir, port, resume, config, mapping
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
         run_dir = Path(run_dir)
@@ -41,6 +44,8 @@ class BackendProcess:
         ]
         if self.resume:
             cmd.append("--resume")
+        if not self.mapping:
+            cmd.append("--no-mapping")
         if self.config:
             cmd += ["--config", str(self.config)]
         self._out = open(self.log, "w")  # noqa: SIM115 (lives as long as the process)
@@ -49,7 +54,8 @@ class BackendProcess:
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"backend exited with {self.proc.returncode}:\n{self.log.read_text()}")
-            if "msn-backend ready" in self.log.read_text():
+            text = self.log.read_text()
+            if "msn-backend ready" in text and (not self.mapping or "msn-backend mapping ready" in text):
                 return self
             time.sleep(0.05)
         raise TimeoutError(f"backend not ready after {timeout} s:\n{self.log.read_text()}")

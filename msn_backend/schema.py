@@ -176,6 +176,8 @@ class SubmapAnchors(msgspec.Struct, frozen=True, kw_only=True):
     robot: str
     submap_ids: list[int]
     T_world_submap: list[Pose]
+    anchor_ids: list[int] = []
+    """Anchor keyframe of each submap: a keyframe belongs to the submap with the latest anchor at or before it."""
 
 
 class Event(msgspec.Struct, frozen=True, kw_only=True):
@@ -196,9 +198,36 @@ class Ack(msgspec.Struct, frozen=True, kw_only=True):
     """Highest contiguous sequence number journaled for this source."""
 
 
+MAX_RENDER_PIXELS = 4096 * 4096
+
+
+class RenderRequest(msgspec.Struct, frozen=True, kw_only=True):
+    """Query of the mapping node's render queryable: a view of the map from any pose."""
+
+    version: int = SCHEMA_MAJOR
+    T_world_cam: Pose
+    intrinsics: Intrinsics
+    """The image size of the reply is ``intrinsics.width x intrinsics.height``."""
+    robot: str = ""
+    """Whose map (empty: the first robot that has one)."""
+
+
+class RenderReply(msgspec.Struct, frozen=True, kw_only=True):
+    version: int = SCHEMA_MAJOR
+    robot: str
+    submap_id: int
+    """The submap that rendered the view."""
+    rgb: Array
+    """(H, W, 3) uint8."""
+    depth: Array
+    """(H, W) float32 camera-z depth in metres."""
+    opacity_mean: float = 0.0
+
+
 INBOUND_TYPES: tuple[type[_Inbound], ...] = (Keyframe, RelativePose, LoopCandidate, PosePrior)
 OUTBOUND_TYPES: tuple[type[msgspec.Struct], ...] = (PoseUpdate, SubmapAnchors, Event, Ack)
-MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in INBOUND_TYPES + OUTBOUND_TYPES}
+QUERY_TYPES: tuple[type[msgspec.Struct], ...] = (RenderRequest, RenderReply)
+MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in INBOUND_TYPES + OUTBOUND_TYPES + QUERY_TYPES}
 InboundMessage = Keyframe | RelativePose | LoopCandidate | PosePrior
 
 _ENCODER = msgspec.msgpack.Encoder()
@@ -328,6 +357,12 @@ def _nonneg(value: int, field: str, name: str) -> None:
         raise SchemaError(field, f"must be >= 0, got {value}", name)
 
 
+def _validate_intrinsics(k: Intrinsics, name: str) -> None:
+    _finite([k.fx, k.fy, k.cx, k.cy], "intrinsics", name)
+    if k.fx <= 0 or k.fy <= 0 or k.width <= 0 or k.height <= 0:
+        raise SchemaError("intrinsics", "focal lengths and image size must be positive", name)
+
+
 def validate(msg: Any) -> None:
     """Semantic checks msgspec's type checks cannot express."""
     name = type(msg).__name__
@@ -336,10 +371,7 @@ def validate(msg: Any) -> None:
         _nonneg(msg.id, "id", name)
         validate_pose(msg.T_world_cam, "T_world_cam", name)
         if msg.intrinsics is not None:
-            k = msg.intrinsics
-            _finite([k.fx, k.fy, k.cx, k.cy], "intrinsics", name)
-            if k.fx <= 0 or k.fy <= 0 or k.width <= 0 or k.height <= 0:
-                raise SchemaError("intrinsics", "focal lengths and image size must be positive", name)
+            _validate_intrinsics(msg.intrinsics, name)
         if msg.inv_depth is not None:
             validate_array(msg.inv_depth, "inv_depth", name, ndim=2)
         if msg.descriptor is not None:
@@ -392,6 +424,13 @@ def validate(msg: Any) -> None:
             raise SchemaError("T_world_submap", f"{len(msg.T_world_submap)} poses for {len(msg.submap_ids)} ids", name)
         for i, p in enumerate(msg.T_world_submap):
             validate_pose(p, f"T_world_submap[{i}]", name)
+        if msg.anchor_ids and len(msg.anchor_ids) != len(msg.submap_ids):
+            raise SchemaError("anchor_ids", f"{len(msg.anchor_ids)} anchors for {len(msg.submap_ids)} ids", name)
+    elif isinstance(msg, RenderRequest):
+        validate_pose(msg.T_world_cam, "T_world_cam", name)
+        _validate_intrinsics(msg.intrinsics, name)
+        if msg.intrinsics.width * msg.intrinsics.height > MAX_RENDER_PIXELS:
+            raise SchemaError("intrinsics", f"at most {MAX_RENDER_PIXELS} pixels per render", name)
 
 
 def endpoints(msg: RelativePose) -> tuple[tuple[str, int], tuple[str, int]]:

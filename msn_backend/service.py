@@ -12,7 +12,10 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -21,12 +24,13 @@ import msgspec
 import numpy as np
 import zenoh
 
-from factors.builders import array_from_pose3, pose_rows
-from factors.keys import POSE_CHR
+from factors.builders import array_from_pose3, msg_from_pose3, pose_rows
+from factors.keys import POSE_CHR, SUBMAP_CHR
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config
-from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError
+from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError, SubmapAnchors
+from msn_backend.storage.session import CONFIG
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -171,6 +175,8 @@ class GraphNode:
             return
         self._published_version = core.version
         changes = core.changes()
+        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
+        self._publish_anchors(changes.version, changes.new + changes.moved)
         if changes.new:
             self._publish_pose_rows(changes.version, changes.new)
         if changes.moved:
@@ -197,6 +203,22 @@ class GraphNode:
             )
             self._put(self.keys.out(robot, "poses"), msg)
 
+    def _publish_anchors(self, version: int, keys: list[int]) -> None:
+        kinds, robots, indices = self.backend.keys.split(keys)
+        by_robot: dict[str, list[int]] = {}
+        for kind, robot, index in zip(kinds, robots, indices, strict=True):
+            if kind == ord(SUBMAP_CHR):
+                by_robot.setdefault(robot, []).append(int(index))
+        core, anchors = self.backend.core, self.backend.submap_anchors
+        for robot, ids in sorted(by_robot.items()):
+            ids.sort()
+            poses = [msg_from_pose3(core.pose(self.backend.keys.submap(robot, i))) for i in ids]
+            anchor_ids = [anchors[(robot, i)] for i in ids]
+            msg = SubmapAnchors(
+                graph_version=version, robot=robot, submap_ids=ids, T_world_submap=poses, anchor_ids=anchor_ids
+            )
+            self._put(self.keys.out(robot, "submaps"), msg)
+
     def _publish_acks(self, force: bool = False) -> None:
         for source, robot in list(self.backend.sources.items()):
             seq = self.backend.acked(source)
@@ -214,6 +236,36 @@ class GraphNode:
         return s
 
 
+class MappingProcess:
+    """The mapping node as a child process of ``serve``, connected as a Zenoh client to the graph node's router.
+
+    It watches its parent's PID and stops by itself if ``serve`` dies without stopping it (SIGKILL)."""
+
+    def __init__(self, run_dir: Path, endpoint: str):
+        cmd = [sys.executable, "-m", "msn_backend.cli", "map", "--connect", endpoint]
+        cmd += ["--config", str(run_dir / CONFIG), "--run-dir", str(run_dir), "--parent-pid", str(os.getpid())]
+        self.proc = subprocess.Popen(cmd)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+def mapping_endpoint(listen: list[str], connect: list[str]) -> str:
+    """Where a local client reaches the backend's router: its first listen endpoint (on loopback)."""
+    for ep in listen or connect:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto == "tcp" and port and port != "0":
+            return f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '[::]') else host}:{port}"
+    raise ValueError(f"no TCP endpoint with a fixed port to start the mapping node on (listen {listen})")
+
+
 def serve(
     cfg: Config,
     run_dir: str | Path,
@@ -221,6 +273,7 @@ def serve(
     resume: bool = False,
     listen: list[str] | None = None,
     zenoh_file: str | Path | None = None,
+    mapping: bool = True,
 ) -> int:
     # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
     # The session opens first, so a busy port leaves no half-made run directory behind.
@@ -237,4 +290,12 @@ def serve(
     node = GraphNode(cfg, backend, session)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
-    return node.run()
+    mapper = None
+    if mapping and backend.session is not None:
+        endpoint = mapping_endpoint(listen or cfg.zenoh.listen, cfg.zenoh.connect)
+        mapper = MappingProcess(backend.session.path, endpoint)
+    try:
+        return node.run()
+    finally:
+        if mapper is not None:
+            mapper.stop()

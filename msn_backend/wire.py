@@ -37,6 +37,12 @@ class Keys:
     def out(self, robot: str, kind: str) -> str:
         return f"{self.prefix}/{robot}/out/{kind}"
 
+    def out_all(self, kind: str) -> str:
+        return f"{self.prefix}/*/out/{kind}"
+
+    def inbound_kind_all(self, kind: str) -> str:
+        return f"{self.prefix}/*/in/{kind}"
+
     def alive(self, robot: str, source: str) -> str:
         return f"{self.prefix}/{robot}/alive/{source}"
 
@@ -55,6 +61,20 @@ class Keys:
     @property
     def graph(self) -> str:
         return f"{self.prefix}/backend/graph"
+
+    @property
+    def render(self) -> str:
+        """Queryable of the mapping node: a RenderRequest in, a RenderReply (colour + depth) out."""
+        return f"{self.prefix}/backend/render"
+
+    @property
+    def map_state(self) -> str:
+        """Queryable of the mapping node: JSON with its submaps (state, anchor, T_world_submap, keyframes)."""
+        return f"{self.prefix}/backend/map"
+
+    @property
+    def mapping_alive(self) -> str:
+        return f"{self.prefix}/backend/alive_mapping"
 
     def parse(self, key: str) -> tuple[str, str, str] | None:
         """``prefix/<robot>/<in|out|alive>/<kind>`` -> (robot, direction, kind), or None."""

@@ -15,8 +15,8 @@ import torch
 from torch.nn import functional
 
 from frontends.datasets import RGBDFolder, downscaled
-from msn_backend.submaps.field import FieldConfig
-from msn_backend.submaps.mapper import MapKeyframe, Mapper, MapperConfig
+from msn_backend.submaps.config import FieldConfig, MapperConfig
+from msn_backend.submaps.mapper import MapKeyframe, Mapper
 from msn_backend.submaps.render import Pinhole
 
 Progress = Callable[[int, int], None]

@@ -9,7 +9,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from msn_backend.submaps.field import FieldConfig, TriPlaneField
+from msn_backend.submaps.config import FieldConfig
+from msn_backend.submaps.field import TriPlaneField
 from msn_backend.submaps.submap import Submap
 
 FIELD = "field.safetensors"

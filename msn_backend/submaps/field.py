@@ -8,29 +8,25 @@ MLP into an occupancy in [0, 1] and an RGB colour in [0, 1].
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 from torch.nn import functional
 
-
-@dataclass(frozen=True)
-class FieldConfig:
-    resolution: int = 128
-    """Plane size N (N x N per plane)."""
-    channels: int = 16
-    """Feature channels C per plane."""
-    hidden: int = 32
-    layers: int = 2
-    frequencies: int = 4
-    """Positional-encoding octaves of the contracted point."""
+from msn_backend.submaps.config import FieldConfig
 
 
 def contract(x: torch.Tensor) -> torch.Tensor:
     """L-infinity scene contraction: identity inside the unit cube, the rest of space squeezed into [-2, 2]^3."""
     n = x.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
     return torch.where(n <= 1.0, x, (2.0 - 1.0 / n) * (x / n))
+
+
+def plane_coordinates(x: torch.Tensor, inner_fraction: float) -> torch.Tensor:
+    """Normalised points (bounds = unit cube) to plane coordinates in [-1, 1]: the bounds span ``inner_fraction``
+    of the plane linearly, the rest of space is contracted (L-infinity) onto the rim."""
+    a = inner_fraction
+    n = x.abs().amax(dim=-1, keepdim=True).clamp_min(1e-9)
+    return x * torch.where(n <= 1.0, a, (a + (1.0 - a) * (1.0 - 1.0 / n)) / n)
 
 
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
@@ -59,8 +55,9 @@ class TriPlaneField(nn.Module):
 
     def features(self, x_submap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(plane features, contracted point in [-2, 2]^3) of (..., 3) submap-frame points."""
-        u = contract((x_submap - self.center) / self.half_extent)
-        g = (u / 2.0).reshape(1, -1, 1, 3)  # grid_sample wants [-1, 1]
+        x = (x_submap - self.center) / self.half_extent
+        u = contract(x)
+        g = plane_coordinates(x, self.cfg.inner_fraction).reshape(1, -1, 1, 3)
         coords = torch.stack([g[..., [0, 1]], g[..., [0, 2]], g[..., [1, 2]]])  # xy, xz, yz: (3, 1, M, 1, 2)
         f = functional.grid_sample(self.planes, coords.reshape(3, -1, 1, 2), mode="bilinear", align_corners=True)
         f = f.squeeze(-1).permute(2, 0, 1).reshape(*x_submap.shape[:-1], -1)  # (..., 3C) concatenated

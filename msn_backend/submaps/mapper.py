@@ -1,65 +1,36 @@
-"""Progressive multi-submap mapping: allocation, training of the active submap, rendering (pure torch).
+"""Progressive multi-submap mapping: allocation, training of the active submap, distillation, memory, rendering
+(pure torch; the store that offloads frozen fields is handed in).
 
-Keyframes arrive with RGB, metric depth and their latest pose estimate. The first keyframe of a submap is its
-anchor: the submap frame is that keyframe's camera frame, so ``T_world_submap`` is the anchor's pose and follows
-the graph. Only the active submap trains; older ones are frozen (and, later, offloaded).
+The first keyframe of a submap is its anchor: the submap frame is that keyframe's camera frame, so
+``T_world_submap`` is the anchor's pose (the graph's ``s`` node, tied to it by a tight factor) and follows every
+new estimate. Only the active submap trains; the previous one teaches it where they overlap; older ones are frozen
+and, beyond the memory budget, offloaded.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import torch
 
-from msn_backend.submaps.field import FieldConfig, TriPlaneField
-from msn_backend.submaps.losses import depth_l1, photometric_l2
+from msn_backend.submaps.allocation import AllocationReason, Allocator
+from msn_backend.submaps.config import MapperConfig
+from msn_backend.submaps.field import TriPlaneField
+from msn_backend.submaps.losses import depth_l1, distillation, photometric_l2
 from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, ray_z_scale, render_rays, sample_depths
-from msn_backend.submaps.submap import (
-    AllocationReason,
-    Submap,
-    SubmapState,
-    allocation_needed,
-    visible_share,
-)
-
-
-@dataclass(frozen=True)
-class MapperConfig:
-    field: FieldConfig = field(default_factory=FieldConfig)
-    half_extent_m: float = 2.0
-    """Half size of a submap's bounds, centred ``half_extent_m`` in front of its anchor camera."""
-    rays: int = 1024
-    samples: int = 32
-    render_samples: int = 32
-    """Samples of the coarse rendering pass (the fine pass uses ``samples`` around the surface it found)."""
-    depth_band: float = 0.1
-    """Half of the samples fall within this relative band around the measured (or found) depth."""
-    mlp_lr: float | None = None
-    """Learning rate of the MLP (None: ``lr``, as the planes)."""
-    near_m: float = 0.1
-    far_m: float = 4.0
-    """Indoor default (the living-room frames see 0.9-3.3 m); stratified samples beyond the scene are wasted,
-    on those frames far 8 m cost 5 dB at the same budget. Outdoor scenes need more (contraction covers it)."""
-    lr: float = 1e-2
-    depth_weight: float = 1.0
-    """Weight of the metric depth L1 against the photometric L2 (1.0 beat 0.1 by 0.9 dB in a 60 s test)."""
-    delta_dist: float = 2.0
-    delta_vis: float = 0.6
-    max_resident_frozen: int = 4
-    """Frozen submaps kept in memory; older ones are offloaded to the store (when there is one)."""
-    device: str = "cpu"
+from msn_backend.submaps.submap import Submap, SubmapState, field_nbytes
 
 
 @dataclass
 class MapKeyframe:
     kf_id: int
-    rgb: torch.Tensor
-    """(H, W, 3) float32 in [0, 1]"""
-    depth: torch.Tensor
-    """(H, W) float32 metres, 0 where unknown"""
+    rgb: torch.Tensor | None
+    """(H, W, 3) float32 in [0, 1]; released once the keyframe's submap is frozen."""
+    depth: torch.Tensor | None
+    """(H, W) float32 metres, 0 where unknown."""
     T_world_cam: torch.Tensor
-    """4x4 float64, latest estimate"""
+    """4x4 float64, latest estimate."""
     cam: Pinhole
 
 
@@ -70,10 +41,24 @@ class SubmapStore(Protocol):
     def load_field(self, submap_id: int, device: str = "cpu") -> TriPlaneField: ...
 
 
+def resolve_device(name: str) -> str:
+    """``auto`` picks CUDA where torch sees it; an explicit CUDA device without CUDA is a clear error."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"submaps.device is {name!r} but torch sees no CUDA device (use cpu or auto)")
+    return name
+
+
 class Mapper:
+    """The submaps of one robot. Allocation is the mapper's own (in-process use) or the graph node's
+    (``add_keyframe(..., submap_id=...)``, as the mapping node does), never both."""
+
     def __init__(self, cfg: MapperConfig, seed: int = 0, store: SubmapStore | None = None):
         self.cfg = cfg
+        self.device = resolve_device(cfg.device)
         self.store = store
+        self.allocator = Allocator(cfg.delta_dist, cfg.delta_vis, cfg.half_extent_m, cfg.far_m)
         self._recent: list[int] = []  # frozen resident submap ids, least recently used first
         self.submaps: list[Submap] = []
         self.keyframes: dict[int, MapKeyframe] = {}
@@ -84,55 +69,93 @@ class Mapper:
         self._source_key: tuple | None = None
         self._source: dict[str, torch.Tensor] = {}
         self.iterations = 0
+        self.distill_steps = 0
 
     @property
     def active(self) -> Submap | None:
         return self.submaps[-1] if self.submaps and self.submaps[-1].state is SubmapState.ACTIVE else None
 
-    def add_keyframe(self, kf: MapKeyframe) -> AllocationReason | None:
-        """Register a keyframe; opens a new submap (freezing the active one) when the paper's trigger fires."""
+    def add_keyframe(self, kf: MapKeyframe, submap_id: int | None = None) -> AllocationReason | None:
+        """Register a keyframe and give it to its submap; a new submap (the keyframe its anchor) when the
+        allocation says so. ``submap_id`` is the graph node's decision; None decides here."""
         self.keyframes[kf.kf_id] = kf
         self._version += 1
-        active = self.active
-        share = 1.0
-        if active is not None:
-            poses = torch.stack([self.keyframes[k].T_world_cam for k in active.keyframes])
-            share = visible_share(kf.cam, kf.T_world_cam, poses, look_at_m=self.cfg.half_extent_m, far=self.cfg.far_m)
-        reason = allocation_needed(active, kf.T_world_cam, share, self.cfg.delta_dist, self.cfg.delta_vis)
+        if submap_id is None:
+            decision = self.allocator.add(kf.kf_id, kf.cam, kf.T_world_cam.numpy())
+            submap_id, reason = decision.submap_id, decision.reason
+        else:
+            reason = AllocationReason.FIRST if not self.submaps else AllocationReason.DISTANCE
+            if any(s.id == submap_id for s in self.submaps):
+                reason = None
         if reason is not None:
-            if active is not None:
-                active.state = SubmapState.FROZEN
-                active.field.requires_grad_(False)
-                self._touch(active)
-            self._open(kf)
-        self.active.keyframes.append(kf.kf_id)
+            self._open(submap_id, kf)
+        s = self.submap(submap_id)
+        if s.state is not SubmapState.ACTIVE:  # a late keyframe of an older submap: its pose is all we keep
+            kf.rgb = kf.depth = None
+        s.keyframes.append(kf.kf_id)
         return reason
 
-    def _open(self, anchor: MapKeyframe) -> None:
+    def submap(self, submap_id: int) -> Submap:
+        for s in self.submaps:
+            if s.id == submap_id:
+                return s
+        raise KeyError(f"no submap {submap_id}")
+
+    def _open(self, submap_id: int, anchor: MapKeyframe) -> None:
+        active = self.active
+        if active is not None:
+            self._freeze(active)
         torch.manual_seed(self._seed + len(self.submaps))
         c = self.cfg
-        f = TriPlaneField(c.field, center=torch.tensor([0.0, 0.0, c.half_extent_m]), half_extent=c.half_extent_m)
-        f = f.to(c.device)
-        self.submaps.append(Submap(len(self.submaps), anchor.kf_id, anchor.T_world_cam.clone(), f))
+        f = self._new_field()
+        self.submaps.append(Submap(submap_id, anchor.kf_id, anchor.T_world_cam.clone(), f))
         self._optimizer = torch.optim.Adam(
-            [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr or c.lr}]
+            [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr}]
         )
 
-    def reanchor(self, T_world_anchor: dict[int, torch.Tensor]) -> None:
-        """A new graph estimate: submaps follow their anchor keyframe, keyframes take their new poses."""
-        self._version += 1
-        for kf_id, T in T_world_anchor.items():
+    def _new_field(self) -> TriPlaneField:
+        """A field whose bounds sit ``half_extent_m`` in front of the anchor camera (what it looks at)."""
+        c = self.cfg
+        f = TriPlaneField(c.field, center=torch.tensor([0.0, 0.0, c.half_extent_m]), half_extent=c.half_extent_m)
+        return f.to(self.device)
+
+    def _freeze(self, s: Submap) -> None:
+        s.state = SubmapState.FROZEN
+        s.field.requires_grad_(False)
+        for k in s.keyframes:  # training images are only needed while a submap trains
+            self.keyframes[k].rgb = self.keyframes[k].depth = None
+        self._optimizer = None
+        self._touch(s)
+
+    def update_poses(self, T_world_cam: dict[int, torch.Tensor]) -> None:
+        """New graph estimates of keyframes (training rays are built from them)."""
+        changed = False
+        for kf_id, T in T_world_cam.items():
             if kf_id in self.keyframes:
                 self.keyframes[kf_id].T_world_cam = T.to(torch.float64)
+                changed = True
+        if changed:
+            self._version += 1
+
+    def reanchor(self, T_world_submap: dict[int, torch.Tensor]) -> None:
+        """New graph estimates of submap anchors: the fields follow, nothing is retrained."""
         for s in self.submaps:
-            if s.anchor_key in T_world_anchor:
-                s.reanchor(T_world_anchor[s.anchor_key])
+            if s.id in T_world_submap:
+                s.reanchor(T_world_submap[s.id])
+        self._version += 1
+
+    def follow_keyframes(self, T_world_cam: dict[int, torch.Tensor]) -> None:
+        """In-process use without a graph: keyframes take new poses and each submap follows its anchor."""
+        self.update_poses(T_world_cam)
+        self.reanchor({s.id: T_world_cam[s.anchor_key] for s in self.submaps if s.anchor_key in T_world_cam})
+
+    # -- training -----------------------------------------------------------------------------------------
 
     def _batch_source(self, s: Submap) -> dict[str, torch.Tensor]:
         """The submap's keyframes stacked once (images, poses in the submap frame); rebuilt when they change."""
         key = (s.id, self._version)
         if self._source_key != key:
-            kfs = [self.keyframes[k] for k in s.keyframes]
+            kfs = [self.keyframes[k] for k in s.keyframes if self.keyframes[k].rgb is not None]
             cam = kfs[0].cam
             if any(kf.cam != cam or kf.depth.shape != kfs[0].depth.shape for kf in kfs):
                 raise ValueError("keyframes of one submap must share intrinsics and image size")
@@ -140,17 +163,21 @@ class Mapper:
                 "rgb": torch.stack([kf.rgb.reshape(-1, 3) for kf in kfs]),
                 "depth": torch.stack([kf.depth.reshape(-1) for kf in kfs]),
                 "T_submap_cam": torch.stack([s.T_submap(kf.T_world_cam) for kf in kfs]).to(torch.float32),
+                "cam": cam,
             }
             self._source_key = key
         return self._source
 
     def train_step(self) -> float:
-        """One optimisation step of the active submap on rays from its keyframes (poses in the submap frame)."""
+        """One optimisation step of the active submap on rays from its keyframes (poses in the submap frame),
+        plus the distillation term where the previous submap overlaps."""
         s = self.active
+        if s is None:
+            raise RuntimeError("no active submap: add a keyframe first")
         c = self.cfg
         g = self._generator
         src = self._batch_source(s)
-        cam = self.keyframes[s.keyframes[0]].cam
+        cam = src["cam"]
         n_kf, n_px = src["depth"].shape
         kf = torch.randint(n_kf, (c.rays,), generator=g)
         flat = torch.randint(n_px, (c.rays,), generator=g)
@@ -158,38 +185,92 @@ class Mapper:
         origins, dirs = camera_rays(src["T_submap_cam"][kf], cam, pix)
         rgb_gt = src["rgb"][kf, flat]
         depth_gt = src["depth"][kf, flat] / ray_z_scale(cam, pix)  # sensor depth is camera-z; the ray is longer
-        o, d = origins.to(c.device), dirs.to(c.device)
-        rgb_gt, depth_gt = rgb_gt.to(c.device), depth_gt.to(c.device)
-        t = sample_depths(len(o), c.samples, c.near_m, c.far_m, depth=depth_gt, depth_band=c.depth_band, generator=g)
-        t = t.to(c.device)
+        t = sample_depths(
+            len(origins), c.samples, c.near_m, c.far_m, depth=depth_gt, depth_band=c.depth_band, generator=g
+        )
+        dev = self.device
+        o, d, t = origins.to(dev), dirs.to(dev), t.to(dev)
+        rgb_gt, depth_gt = rgb_gt.to(dev), depth_gt.to(dev)
         out = render_rays(s.field, o, d, t)
         loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)
+        teacher = self.teacher()
+        if teacher is not None:
+            x = (o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3)
+            pick = torch.randint(len(x), (c.distill_points,), generator=g).to(dev)
+            term = self._distillation(teacher, s, x[pick])
+            if term is not None:
+                loss = loss + term
+                self.distill_steps += 1
         self._optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._optimizer.step()
         self.iterations += 1
         return loss.item()
 
+    def teacher(self) -> Submap | None:
+        """The submap before the active one, when distillation is on (made resident)."""
+        if not self.cfg.distill or len(self.submaps) < 2 or self.active is None:
+            return None
+        return self.resident(self.submaps[-2].id)
+
+    def _distillation(self, teacher: Submap, student: Submap, x_student: torch.Tensor) -> torch.Tensor | None:
+        """The paper's teacher-student loss on the student's training samples that lie in the teacher's bounds,
+        weighted by the share of the teacher's keyframes that see them; None when none overlap."""
+        T_teacher_student = (torch.linalg.inv(teacher.T_world_submap) @ student.T_world_submap).to(torch.float32)
+        T_teacher_student = T_teacher_student.to(x_student.device)
+        x_teacher = x_student @ T_teacher_student[:3, :3].T + T_teacher_student[:3, 3]
+        f = teacher.field
+        inside = ((x_teacher - f.center) / f.half_extent).abs().amax(dim=-1) <= 1.0
+        if not bool(inside.any()):
+            return None
+        x_teacher, x_student = x_teacher[inside], x_student[inside]
+        weights = self._teacher_visibility(teacher, x_teacher)
+        if float(weights.sum()) <= 0.0:
+            return None
+        with torch.no_grad():
+            taught = f(x_teacher)
+        return distillation(taught, student.field(x_student), self.cfg.w_g, self.cfg.w_c, weights)
+
+    def _teacher_visibility(self, teacher: Submap, x_teacher: torch.Tensor) -> torch.Tensor:
+        """Per point, the share of the teacher's keyframes whose frustum (within far_m) contains it."""
+        kfs = [self.keyframes[k] for k in teacher.keyframes]
+        T_cam_teacher = torch.stack([torch.linalg.inv(teacher.T_submap(kf.T_world_cam)) for kf in kfs])
+        T_cam_teacher = T_cam_teacher.to(torch.float32).to(x_teacher.device)
+        p = torch.einsum("kij,nj->kni", T_cam_teacher[:, :3, :3], x_teacher) + T_cam_teacher[:, None, :3, 3]
+        cam = kfs[0].cam
+        z = p[..., 2]
+        zs = z.clamp_min(1e-6)
+        u, v = cam.fx * p[..., 0] / zs + cam.cx, cam.fy * p[..., 1] / zs + cam.cy
+        seen = (z > 0) & (z < self.cfg.far_m) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        return seen.float().mean(dim=0)
+
+    # -- memory -------------------------------------------------------------------------------------------
+
+    def resident_frozen_mb(self) -> float:
+        return sum(field_nbytes(self.submap(i).field) for i in self._recent) / 2**20
+
     def _touch(self, s: Submap) -> None:
-        """Mark a frozen submap as just used; offload the least recently used beyond the budget."""
+        """Mark a frozen submap as just used; offload the least recently used while over the budget."""
         if s.id in self._recent:
             self._recent.remove(s.id)
         self._recent.append(s.id)
-        while self.store is not None and len(self._recent) > self.cfg.max_resident_frozen:
-            old = self.submaps[self._recent.pop(0)]
+        while self.store is not None and len(self._recent) > 1 and self.resident_frozen_mb() > self.cfg.max_resident_mb:
+            old = self.submap(self._recent.pop(0))
             self.store.save(old)
             old.field = None
             old.state = SubmapState.OFFLOADED
 
     def resident(self, submap_id: int) -> Submap:
         """The submap with its field in memory (reloaded from the store if it was offloaded)."""
-        s = self.submaps[submap_id]
+        s = self.submap(submap_id)
         if s.state is SubmapState.OFFLOADED:
-            s.field = self.store.load_field(s.id, self.cfg.device)
+            s.field = self.store.load_field(s.id, self.device)
             s.state = SubmapState.FROZEN
-        if s.state is SubmapState.FROZEN:
+        if s.state is SubmapState.FROZEN and (not self._recent or self._recent[-1] != s.id):
             self._touch(s)
         return s
+
+    # -- rendering ----------------------------------------------------------------------------------------
 
     def submap_for(self, T_world_cam: torch.Tensor) -> Submap:
         """The submap whose bounds' centre is nearest to the point the camera looks at (made resident)."""
@@ -205,20 +286,23 @@ class Mapper:
     @torch.no_grad()
     def render(self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``."""
+        if not self.submaps:
+            raise RuntimeError("nothing to render yet: no submap has been created")
         s = self.submap_for(T_world_cam)
         c = self.cfg
+        dev = self.device
         pix = pixel_grid(cam)
         o, d = camera_rays(s.T_submap(T_world_cam).to(torch.float32), cam, pix)
         rgb, depth = [], []
         for i in range(0, len(pix), chunk):
-            oo, dd = o[i : i + chunk].to(c.device), d[i : i + chunk].to(c.device)
+            oo, dd = o[i : i + chunk].to(dev), d[i : i + chunk].to(dev)
             # Coarse pass for where the surface is, then the training-time sample layout around it.
-            t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(c.device)
+            t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
             coarse = render_rays(s.field, oo, dd, t)
             guess = torch.where(coarse.opacity > 0.5, coarse.depth / coarse.opacity.clamp_min(1e-6), 0.0)
             t = sample_depths(
-                len(oo), c.samples, c.near_m, c.far_m, depth=guess, depth_band=c.depth_band, perturb=False
-            ).to(c.device)
+                len(oo), c.samples, c.near_m, c.far_m, depth=guess.cpu(), depth_band=c.depth_band, perturb=False
+            ).to(dev)
             out = render_rays(s.field, oo, dd, t)
             rgb.append(out.rgb.cpu())
             depth.append(out.depth.cpu() * ray_z_scale(cam, pix[i : i + chunk]))

@@ -1,4 +1,4 @@
-"""Submaps on pose nodes: re-anchoring, progressive allocation, distillation (pure torch + numpy).
+"""Submaps on pose nodes: re-anchoring, rendering one view, distillation (pure torch).
 
 A submap's field never sees world coordinates. Rays reach it through ``T_submap_cam = T_world_submap^-1
 T_world_cam``, so when the graph moves the anchor (a loop closure) only ``T_world_submap`` changes, and nothing
@@ -63,44 +63,12 @@ def render_view(
     return render_rays(submap.field, origins, dirs, t)
 
 
-def visible_share(
-    cam: Pinhole, T_world_cam: torch.Tensor, T_world_keyframes: torch.Tensor, look_at_m: float, far: float
-) -> float:
-    """Share of keyframes whose viewed point (``look_at_m`` along their optical axis) the current camera sees.
-
-    This is the paper's ``|K_i ∩ V_t| / |K_i|`` with a keyframe standing for the region it looked at.
-    """
-    if len(T_world_keyframes) == 0:
-        return 1.0
-    T = T_world_keyframes.to(torch.float64)
-    points = T[:, :3, 3] + look_at_m * T[:, :3, 2]
-    T_cam_world = torch.linalg.inv(T_world_cam.to(torch.float64))
-    p = points @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    z = p[:, 2]
-    u = cam.fx * p[:, 0] / z.clamp_min(1e-9) + cam.cx
-    v = cam.fy * p[:, 1] / z.clamp_min(1e-9) + cam.cy
-    seen = (z > 0) & (z < far) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-    return float(seen.double().mean())
-
-
-class AllocationReason(enum.StrEnum):
-    FIRST = "first"
-    DISTANCE = "distance"
-    VISIBILITY = "visibility"
-
-
-def allocation_needed(
-    active: Submap | None, T_world_cam: torch.Tensor, share_visible: float, delta_dist: float, delta_vis: float
-) -> AllocationReason | None:
-    """The paper's trigger: camera farther than ``delta_dist`` from the active submap's centre, or fewer than
-    ``delta_vis`` of its keyframes visible."""
-    if active is None:
-        return AllocationReason.FIRST
-    if float(torch.linalg.norm(T_world_cam[:3, 3].to(torch.float64) - active.center_world())) > delta_dist:
-        return AllocationReason.DISTANCE
-    if share_visible < delta_vis:
-        return AllocationReason.VISIBILITY
-    return None
+def field_nbytes(field: TriPlaneField | None) -> int:
+    """Bytes of a field's parameters and buffers (what a resident frozen submap costs)."""
+    if field is None:
+        return 0
+    tensors = list(field.parameters()) + list(field.buffers())
+    return sum(t.numel() * t.element_size() for t in tensors)
 
 
 def distill_step(

@@ -1,8 +1,10 @@
+import msgspec
 import numpy as np
 import pytest
 from evo.tools import file_interface
 
 from factors.builders import pose_rows
+from factors.records import FactorKind
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected, SubmitStatus
 from msn_backend.bench.pgo import encoded_stream, feed
@@ -185,3 +187,42 @@ def test_refinement_backs_off_while_it_finds_nothing(cfg):
     backend.core.reseed(arrays_to_values(keys, rows))  # knock the estimate off the optimum
     refine_now()
     assert backend.stats.refinements_applied == applied + 1 and backend._refine_interval_s == 1.0
+
+
+def image_kf(seq, kf_id, x, robot="r1"):
+    """A keyframe with a (tiny) image: it takes part in submap allocation."""
+    from frontends.datasets import encode_rgb_jpeg
+
+    k = schema.Intrinsics(fx=2.0, fy=2.0, cx=4.0, cy=3.0, width=8, height=6)
+    rgb = encode_rgb_jpeg(np.full((6, 8, 3), 128, np.uint8))
+    return msgspec.structs.replace(kf(seq, kf_id, robot=robot, x=x), intrinsics=k, rgb=rgb)
+
+
+def test_keyframes_with_images_anchor_submaps_in_the_graph_and_replay_the_same(cfg, tmp_path):
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run, workers=False)
+    seq = 0
+    for i in range(6):  # 1 m apart along x; delta_dist 2 m opens submaps at keyframes 0 and 3
+        b.submit(image_kf(seq, i, float(i)))
+        if i:
+            b.submit(odo(seq + 1, i - 1, i))
+        seq += 2
+        b.commit()
+    b.submit(kf(seq, 6, x=6.0))  # pose only (a pose graph): no submap, whatever the distance
+    b.submit(odo(seq + 1, 5, 6))
+    b.commit()
+    anchors = [r for r in b.snapshot().records if r.kind is FactorKind.SUBMAP_ANCHOR]
+    assert [r.keys for r in anchors] == [
+        [b.keys.pose("r1", 0), b.keys.submap("r1", 0)],
+        [b.keys.pose("r1", 3), b.keys.submap("r1", 1)],
+    ]
+    assert b.submap_anchors == {("r1", 0): 0, ("r1", 1): 3}
+    for sid, kf_id in [(0, 0), (1, 3)]:
+        T_s = b.core.pose(b.keys.submap("r1", sid))
+        assert T_s.equals(b.core.pose(b.keys.pose("r1", kf_id)), 1e-6)
+    records = [(r.kind, r.keys) for r in b.snapshot().records]
+    b.close()
+    resumed = Backend.resume(run, workers=False)
+    assert [(r.kind, r.keys) for r in resumed.snapshot().records] == records
+    assert resumed.submap_anchors == {("r1", 0): 0, ("r1", 1): 3}
+    resumed.close()

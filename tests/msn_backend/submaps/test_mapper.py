@@ -5,10 +5,11 @@ import dataclasses
 import torch
 
 from msn_backend.storage.submaps import SubmapStore
-from msn_backend.submaps.field import FieldConfig
-from msn_backend.submaps.mapper import MapKeyframe, Mapper, MapperConfig
+from msn_backend.submaps.allocation import AllocationReason
+from msn_backend.submaps.config import FieldConfig, MapperConfig
+from msn_backend.submaps.mapper import MapKeyframe, Mapper
 from msn_backend.submaps.render import camera_rays, pixel_grid
-from msn_backend.submaps.submap import AllocationReason, SubmapState
+from msn_backend.submaps.submap import SubmapState, field_nbytes
 from tests.msn_backend.submaps.test_submaps import CAM, pose, sphere_scene
 
 SMALL = MapperConfig(
@@ -40,6 +41,17 @@ def test_a_new_submap_opens_past_delta_dist_and_the_old_one_freezes():
     assert first.state is SubmapState.FROZEN and second.state is SubmapState.ACTIVE
     assert first.keyframes == [0, 1, 2] and second.keyframes == [3]
     assert not any(p.requires_grad for p in first.field.parameters())
+    assert all(mapper.keyframes[k].rgb is None for k in first.keyframes)  # training images go with the freeze
+    assert mapper.keyframes[3].rgb is not None
+
+
+def test_the_graph_nodes_allocation_is_followed():
+    mapper = Mapper(SMALL)
+    assert mapper.add_keyframe(keyframe(0, pose()), submap_id=0) is AllocationReason.FIRST
+    assert mapper.add_keyframe(keyframe(1, pose(0.0, (5.0, 0.0, 0.0))), submap_id=0) is None  # not its own call
+    assert mapper.add_keyframe(keyframe(2, pose(0.0, (0.1, 0.0, 0.0))), submap_id=1) is not None
+    assert [s.keyframes for s in mapper.submaps] == [[0, 1], [2]]
+    assert [s.anchor_key for s in mapper.submaps] == [0, 2]
 
 
 def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
@@ -51,19 +63,21 @@ def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
     T_cam = pose(0.1, (0.3, 0.0, 0.0))
     rgb, depth = mapper.render(T_cam, CAM)
     delta = pose(0.7, (3.0, -1.0, 2.0))  # a loop closure moves the anchor keyframe and everything on it
-    mapper.reanchor({0: delta @ mapper.keyframes[0].T_world_cam})
+    mapper.follow_keyframes({0: delta @ mapper.keyframes[0].T_world_cam})
     assert len(mapper.submaps) == 1
     rgb2, depth2 = mapper.render(delta @ T_cam, CAM)
     assert torch.allclose(rgb, rgb2, atol=1e-4) and torch.allclose(depth, depth2, atol=1e-3)
 
 
 def test_offloaded_submaps_reload_to_the_same_render_and_memory_stays_bounded(tmp_path):
-    cfg = dataclasses.replace(SMALL, max_resident_frozen=1)
+    one_field_mb = field_nbytes(Mapper(SMALL)._new_field()) / 2**20
+    cfg = dataclasses.replace(SMALL, max_resident_mb=1.5 * one_field_mb)  # room for one frozen field
     mapper = Mapper(cfg, store=SubmapStore(tmp_path))
     for i in range(5):  # five submaps, 3 m apart: each keyframe opens a new one
         mapper.add_keyframe(keyframe(i, pose(0.0, (3.0 * i, 0.0, 0.0))))
         for _ in range(5):
             mapper.train_step()
+        assert mapper.resident_frozen_mb() <= cfg.max_resident_mb
     assert len(mapper.submaps) == 5
     states = [s.state for s in mapper.submaps]
     assert states == [SubmapState.OFFLOADED] * 3 + [SubmapState.FROZEN, SubmapState.ACTIVE]
@@ -76,3 +90,23 @@ def test_offloaded_submaps_reload_to_the_same_render_and_memory_stays_bounded(tm
     assert mapper.submaps[0].state is SubmapState.FROZEN and mapper.submaps[3].state is SubmapState.OFFLOADED
     rgb2, depth2 = mapper.render(into_3, CAM)  # submap 3 reloaded from its files
     assert torch.equal(rgb, rgb2) and torch.equal(depth, depth2)
+
+
+def test_the_previous_submap_teaches_the_active_one_and_never_changes():
+    mapper = Mapper(SMALL)
+    mapper.add_keyframe(keyframe(0, pose()))
+    for _ in range(30):
+        mapper.train_step()
+    mapper.add_keyframe(keyframe(1, pose(0.8)))  # turned: a new submap, overlapping the first
+    teacher, student = mapper.submaps
+    assert student.state is SubmapState.ACTIVE
+    frozen = {k: v.clone() for k, v in teacher.field.state_dict().items()}
+    for _ in range(10):
+        mapper.train_step()
+    assert mapper.distill_steps == 10
+    assert all(torch.equal(v, teacher.field.state_dict()[k]) for k, v in frozen.items())
+    no_distill = Mapper(dataclasses.replace(SMALL, distill=False))
+    no_distill.add_keyframe(keyframe(0, pose()))
+    no_distill.add_keyframe(keyframe(1, pose(0.8)))
+    no_distill.train_step()
+    assert no_distill.distill_steps == 0

@@ -5,17 +5,12 @@ import math
 import pytest
 import torch
 
-from msn_backend.submaps.field import FieldConfig, TriPlaneField, contract
+from msn_backend.submaps.allocation import AllocationReason, Allocator, allocation_needed, visible_share
+from msn_backend.submaps.config import FieldConfig
+from msn_backend.submaps.field import TriPlaneField, contract, plane_coordinates
 from msn_backend.submaps.losses import normalized_depth, photometric_l2
 from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, render_rays, sample_depths
-from msn_backend.submaps.submap import (
-    AllocationReason,
-    Submap,
-    allocation_needed,
-    distill_step,
-    render_view,
-    visible_share,
-)
+from msn_backend.submaps.submap import Submap, distill_step, render_view
 
 CAM = Pinhole(fx=40.0, fy=40.0, cx=32.0, cy=24.0, width=64, height=48)
 SMALL = FieldConfig(resolution=32, channels=8, hidden=32, layers=2, frequencies=2)
@@ -113,9 +108,9 @@ def test_normalized_depth_ignores_scale_and_shift():
 
 
 def test_allocation_triggers_at_delta_dist_and_delta_vis():
-    active = make_submap(anchor=pose(0.0, (1.0, 0.0, 0.0)))  # its anchor camera, the submap's centre, at x = 1
-    near_centre = pose(0.0, (1.0 + 1.99, 0.0, 0.0))
-    far_away = pose(0.0, (1.0, 0.0, -2.01))
+    active = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).numpy()  # the anchor camera, its centre, at x = 1
+    near_centre = pose(0.0, (1.0 + 1.99, 0.0, 0.0)).numpy()
+    far_away = pose(0.0, (1.0, 0.0, -2.01)).numpy()
     assert allocation_needed(None, near_centre, 1.0, 2.0, 0.6) is AllocationReason.FIRST
     assert allocation_needed(active, near_centre, 1.0, 2.0, 0.6) is None
     assert allocation_needed(active, far_away, 1.0, 2.0, 0.6) is AllocationReason.DISTANCE
@@ -126,9 +121,32 @@ def test_allocation_triggers_at_delta_dist_and_delta_vis():
 def test_visible_share_counts_keyframes_whose_view_the_camera_sees():
     keyframes = torch.stack(
         [pose(0.0, (0.0, 0.0, 0.0)), pose(0.0, (0.5, 0.0, 0.0)), pose(math.pi / 2, (20.0, 0.0, 0.0))]
-    )
-    assert visible_share(CAM, pose(), keyframes, look_at_m=2.0, far=10.0) == pytest.approx(2 / 3)
-    assert visible_share(CAM, pose(math.pi), keyframes, look_at_m=2.0, far=10.0) == 0.0
+    ).numpy()
+    assert visible_share(CAM, pose().numpy(), keyframes, look_at_m=2.0, far=10.0) == pytest.approx(2 / 3)
+    assert visible_share(CAM, pose(math.pi).numpy(), keyframes, look_at_m=2.0, far=10.0) == 0.0
+
+
+def test_the_allocator_opens_submaps_on_its_triggers_and_numbers_them():
+    alloc = Allocator(delta_dist=2.0, delta_vis=0.6, look_at_m=2.0, far_m=10.0)
+    first = alloc.add(0, CAM, pose().numpy())
+    assert (first.submap_id, first.reason) == (0, AllocationReason.FIRST)
+    assert alloc.add(1, CAM, pose(0.0, (0.0, 0.0, 1.0)).numpy()).reason is None
+    turned = alloc.add(2, CAM, pose(math.pi, (0.0, 0.0, 1.0)).numpy())  # looking back: nothing of it in view
+    assert (turned.submap_id, turned.reason) == (1, AllocationReason.VISIBILITY)
+    moved = alloc.add(3, CAM, pose(math.pi, (0.0, 0.0, 3.5)).numpy())
+    assert (moved.submap_id, moved.reason) == (2, AllocationReason.DISTANCE)
+    assert alloc.active.anchor_kf == 3
+
+
+def test_plane_coordinates_give_the_bounds_their_share_of_the_plane():
+    x = torch.tensor([[1.0, 0.0, 0.0], [0.5, -0.5, 0.25], [1e6, 0.0, 0.0], [2.0, 2.0, 0.0]])
+    for a in (0.5, 0.8):
+        g = plane_coordinates(x, a)
+        assert torch.allclose(g[0], torch.tensor([a, 0.0, 0.0]))
+        assert torch.allclose(g[1], a * x[1])
+        assert 0.999 < float(g[2, 0]) <= 1.0
+        assert torch.allclose(g[3], torch.full((3,), a + (1 - a) * 0.5) * torch.tensor([1.0, 1.0, 0.0]))
+    assert torch.allclose(plane_coordinates(x, 0.5), contract(x) / 2.0)
 
 
 def test_distillation_moves_the_student_and_never_the_teacher():
