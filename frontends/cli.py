@@ -116,6 +116,73 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0 if summary["all_acked"] else 1
 
 
+def cmd_dataset(args: argparse.Namespace) -> int:
+    """Open a recording as a front-end would and summarise it (frames, camera, depth, poses, stereo, descriptor)."""
+    import time
+
+    from frontends.descriptors import DescriptorError, make_descriptor
+    from frontends.readers import DatasetError, DatasetFormat, open_dataset
+
+    try:
+        extractor = None
+        if args.descriptor:
+            options = {"weights": args.weights} if args.descriptor == "salad" else {}
+            extractor = make_descriptor(args.descriptor, **options)
+        seq = open_dataset(args.path, DatasetFormat(args.format), stride=args.stride, start=args.start, end=args.end)
+        if len(seq) == 0:
+            raise DatasetError(f"{args.path}: no frames in the selection")
+        first, last = seq[0], seq[-1]
+        k = first.intrinsics
+        report = {
+            "path": args.path,
+            "reader": type(getattr(seq, "source", seq)).__name__,
+            "frames": len(seq),
+            "first_index": first.index,
+            "last_index": last.index,
+            "duration_s": (last.stamp_ns - first.stamp_ns) / 1e9,
+            "size": [k.width, k.height],
+            "intrinsics": [k.fx, k.fy, k.cx, k.cy],
+            "distorted": first.distortion is not None,
+            "depth": first.depth_m is not None,
+            "reference_pose": first.T_world_cam is not None,
+            "stereo_baseline_m": None if first.right is None else round(first.right.baseline_m, 4),
+        }
+        if extractor is not None:
+            t0 = time.perf_counter()
+            d = extractor(first.rgb)
+            report.update(
+                descriptor=extractor.name, descriptor_dim=int(d.size), descriptor_ms=1e3 * (time.perf_counter() - t0)
+            )
+    except (DatasetError, DescriptorError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(report))
+    return 0
+
+
+def cmd_vocab_train(args: argparse.Namespace) -> int:
+    """Train the VLAD vocabulary (k-means over RootSIFT) of the weight-free ``vlad`` descriptor from images."""
+    from frontends.descriptors import DescriptorError, train_vocabulary
+    from frontends.readers import image_files, load_rgb
+
+    try:
+        files = image_files(args.images, stride=args.stride)
+        vocab = train_vocabulary(
+            (load_rgb(f) for f in files),
+            k=args.k,
+            seed=args.seed,
+            per_image=args.per_image,
+            pca_dim=args.pca_dim,
+            meta={"sources": sorted({str(f.parent) for f in files})},
+        )
+    except (DescriptorError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    path = vocab.save(args.output)
+    print(json.dumps({"output": str(path), "bytes": path.stat().st_size, "dim": vocab.dim, **vocab.meta}))
+    return 0
+
+
 def progress_bar(label: str):
     """A rich progress bar on stderr: (update(done, total), context manager)."""
     from rich.console import Console
@@ -171,6 +238,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
     s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
     s.set_defaults(func=cmd_sim)
+    d = sub.add_parser("dataset", help="open a recording (TUM, EuRoC, KITTI, ROS bag, Open3D, NeRF) and summarise it")
+    d.add_argument("path", help="dataset folder, bag, or transforms.json")
+    d.add_argument(
+        "--format",
+        default="auto",
+        choices=["auto", "rgbd-folder", "nerf", "tum", "euroc", "kitti", "rosbag"],
+        help="layout (default: detected from the files)",
+    )
+    d.add_argument("--stride", type=int, default=1, help="use every n-th frame (default: 1)")
+    d.add_argument("--start", type=int, default=0, help="first frame (default: 0)")
+    d.add_argument("--end", type=int, help="stop before this frame (default: the last)")
+    d.add_argument("--descriptor", choices=["vlad", "salad"], help="also time one global descriptor")
+    d.add_argument("--weights", help="checkpoint for --descriptor salad (dino_salad.ckpt); never downloaded")
+    d.set_defaults(func=cmd_dataset)
+    v = sub.add_parser("vocab", help="descriptor vocabularies").add_subparsers(dest="vocab_command", required=True)
+    vt = v.add_parser("train", help="train the VLAD vocabulary of the weight-free 'vlad' descriptor")
+    vt.add_argument("images", nargs="+", help="image files or folders of images")
+    vt.add_argument("--output", required=True, help="where to write the .npz (e.g. frontends/data/vlad_vocab.npz)")
+    vt.add_argument("--k", type=int, default=32, help="number of visual words (default: 32)")
+    vt.add_argument("--stride", type=int, default=1, help="use every n-th image of each folder (default: 1)")
+    vt.add_argument("--per-image", type=int, default=1000, help="RootSIFT descriptors sampled per image")
+    vt.add_argument("--pca-dim", type=int, default=0, help="PCA output dimension, 0 for none (default)")
+    vt.add_argument("--seed", type=int, default=0, help="seed of the sampling and k-means (default: 0)")
+    vt.set_defaults(func=cmd_vocab_train)
     return p
 
 

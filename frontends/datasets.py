@@ -11,12 +11,16 @@ Every reader yields :class:`Frame`s in one convention, so downstream code never 
   reader converts (see :class:`PixelConvention`).
 - ``stamp_ns`` is synthetic (``index / fps``): neither format stores capture times.
 
+TUM RGB-D, EuRoC, KITTI and ROS bags (real capture times, stereo, distortion) are in ``frontends.readers``,
+whose ``open_dataset`` also opens the two formats here.
+
 Images are read lazily, one frame per ``__getitem__``, so a reader over thousands of frames costs only its index.
 EXIF orientation is ignored: intrinsics and poses refer to the pixels as stored, as COLMAP sees them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import math
@@ -66,20 +70,47 @@ class MissingImage(enum.Enum):
 
 
 @dataclass(frozen=True, eq=False)
+class StereoView:
+    """The right camera of a stereo pair at the same instant, so a tracker can compute depth (StereoSGBM).
+
+    ``rectified`` says whether the pair is already row-aligned (KITTI); otherwise (EuRoC) rectify first with
+    both cameras' intrinsics and distortion and ``T_left_right``.
+    """
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8, RGB order (grey cameras replicated to three channels)."""
+    intrinsics: Intrinsics
+    T_left_right: np.ndarray
+    """(4, 4) float64: maps right-camera points into the left (the frame's) camera."""
+    rectified: bool
+    distortion: np.ndarray | None = None
+    """OpenCV coefficients (k1, k2, p1, p2[, k3]) of the right camera; None when the image is undistorted."""
+
+    @property
+    def baseline_m(self) -> float:
+        return float(np.linalg.norm(self.T_left_right[:3, 3]))
+
+
+@dataclass(frozen=True, eq=False)
 class Frame:
-    """One posed image; ``eq=False`` because array fields have no single truth value."""
+    """One image with what is known about it; ``eq=False`` because array fields have no single truth value."""
 
     index: int
+    """Index in the full recording (kept by stride/start selections, so files and poses stay traceable)."""
     rgb: np.ndarray
     """(H, W, 3) uint8, RGB order."""
     depth_m: np.ndarray | None
     """(H, W) float32 metres, 0 where invalid; None for RGB-only data."""
-    T_world_cam: np.ndarray
-    """(4, 4) float64, OpenCV camera."""
+    T_world_cam: np.ndarray | None
+    """(4, 4) float64, OpenCV camera; the dataset's reference pose, None where the dataset has none for it."""
     intrinsics: Intrinsics
     stamp_ns: int
     rgb_path: Path | None = None
     """Where the colour image came from, for messages; None for derived frames."""
+    distortion: np.ndarray | None = None
+    """OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) of the raw image; None when undistorted."""
+    right: StereoView | None = None
+    """The second camera of a stereo rig, None for monocular / RGB-D data."""
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -91,7 +122,7 @@ class Frame:
             raise ValueError(
                 f"frame {self.index}: depth_m must be ({h}, {w}) float32, got {self.depth_m.shape} {self.depth_m.dtype}"
             )
-        if self.T_world_cam.shape != (4, 4):
+        if self.T_world_cam is not None and self.T_world_cam.shape != (4, 4):
             raise ValueError(f"frame {self.index}: T_world_cam must be 4x4, got {self.T_world_cam.shape}")
 
 
@@ -187,14 +218,17 @@ def downscaled(frame: Frame, width: int, height: int) -> Frame:
     depth = None
     if frame.depth_m is not None:
         depth = cv2.resize(frame.depth_m, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
-    return Frame(
-        index=frame.index,
-        rgb=rgb,
-        depth_m=depth,
-        T_world_cam=frame.T_world_cam,
-        intrinsics=scale_intrinsics(frame.intrinsics, width, height),
-        stamp_ns=frame.stamp_ns,
-        rgb_path=frame.rgb_path,
+    right = frame.right
+    if right is not None:
+        rw = round(right.intrinsics.width * width / frame.intrinsics.width)
+        rh = round(right.intrinsics.height * height / frame.intrinsics.height)
+        right = dataclasses.replace(
+            right,
+            rgb=cv2.resize(right.rgb, (rw, rh), interpolation=cv2.INTER_AREA),
+            intrinsics=scale_intrinsics(right.intrinsics, rw, rh),
+        )
+    return dataclasses.replace(
+        frame, rgb=rgb, depth_m=depth, intrinsics=scale_intrinsics(frame.intrinsics, width, height), right=right
     )
 
 
@@ -262,8 +296,11 @@ def keyframe_from_frame(
 ) -> Keyframe:
     """A wire :class:`schema.Keyframe`: JPEG colour, 16-bit PNG depth in millimetres, pose and intrinsics.
 
-    Depth beyond 65.535 m is clipped: the schema fixes Keyframe depth to 16-bit millimetres.
+    Depth beyond 65.535 m is clipped: the schema fixes Keyframe depth to 16-bit millimetres. A frame without a
+    pose (``T_world_cam`` None: no reference) needs one from tracking first (``dataclasses.replace``).
     """
+    if frame.T_world_cam is None:
+        raise ValueError(f"frame {frame.index} has no T_world_cam; set the tracked pose before sending it")
     return Keyframe(
         source=source,
         seq=seq,

@@ -49,7 +49,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
-            result = mapping.run(args.path, budget_s=args.budget_s, progress=update)
+            result = mapping.run(args.path, budget_s=args.budget_s, cfg=cfg.submaps, progress=update)
     elif args.what == "loops":
         from frontends.sim import TrajectoryFormat
         from msn_backend.bench import loops
@@ -59,6 +59,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
             result = loops.run(
                 args.path, TrajectoryFormat(args.format), cfg, outliers=args.outliers, seed=args.seed, progress=update
             )
+    elif args.what == "tracking":
+        from msn_backend.bench import tracking
+
+        update, bar = progress_bar(Path(args.path).name)
+        with bar:
+            result = tracking.run(args.path, stride=args.stride, progress=update)
     else:
         from msn_backend.bench import transport
 
@@ -93,14 +99,132 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from msn_backend.service import serve
 
     cfg = load_config(args.config)
-    return serve(cfg, args.run_dir, resume=args.resume, listen=args.listen or None, zenoh_file=args.zenoh_config)
+    return serve(
+        cfg,
+        args.run_dir,
+        resume=args.resume,
+        listen=args.listen or None,
+        zenoh_file=args.zenoh_config,
+        mapping=not args.no_mapping,
+    )
+
+
+def cmd_map(args: argparse.Namespace) -> int:
+    from msn_backend.mapping_node import run_mapping_node
+
+    return run_mapping_node(load_config(args.config), args.connect, args.run_dir, args.parent_pid)
+
+
+def _graph_view(args: argparse.Namespace):
+    from msn_backend.inspect import load_live, load_run
+
+    if args.live:
+        return load_live(args.live, prefix=args.prefix, timeout_s=args.timeout_s)
+    if not args.run_dir:
+        raise ValueError("give a RUN_DIR or --live ENDPOINT")
+    return load_run(args.run_dir)
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from msn_backend.inspect import summarize
+    from rich.console import Console
 
-    _print_report(summarize(args.run_dir), args.json)
+    from msn_backend import inspect
+
+    view = _graph_view(args)
+    # With --json, stdout carries nothing but the JSON object; piped output gets wide tables, not 80 columns.
+    console = Console(stderr=args.json, width=None if sys.stdout.isatty() else 160)
+    if args.key:
+        node = inspect.node_report(view, args.key)
+        if args.json:
+            print(json.dumps(node.to_json()))
+        else:
+            inspect.render_node(node, console)
+        return 0
+    report = inspect.build_report(view, worst=args.worst)
+    history = None
+    if (args.rrd or args.plot) and view.run_dir is not None and view.source is not inspect.GraphSource.LIVE:
+        history = inspect.error_history(view.run_dir)
+    if args.rrd:
+        from msn_backend.viz.rerun_recording import write_rrd
+
+        console.print(f"wrote {write_rrd(view, args.rrd, history, report)}")
+    if args.plot:
+        from msn_backend.evaluation import Alignment, TrajectoryFormat
+        from msn_backend.viz.plots import GroundTruth, plot_session
+
+        gt = GroundTruth(Path(args.gt), TrajectoryFormat(args.gt_format), Alignment(args.align)) if args.gt else None
+        console.print(f"wrote {plot_session(view, args.plot, history, gt, robot=args.robot)}")
+    if args.json:
+        print(json.dumps(report.to_json()))
+    else:
+        inspect.render_report(report, console)
     return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from msn_backend.export import ExportFormat, export
+
+    text = export(_graph_view(args), ExportFormat(args.format), robot=args.robot)
+    if args.output:
+        Path(args.output).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from msn_backend import evaluation as ev
+
+    console = Console(stderr=args.json)
+    if args.what == "colmap":
+        opts = ev.ColmapOptions(
+            max_image_size=args.max_image_size,
+            max_features=args.max_features,
+            matching=ev.Matching(args.matching),
+            overlap=args.overlap,
+            threads=args.threads,
+        )
+        ref = ev.colmap_reference(args.images, opts, work_dir=args.work_dir)
+        out = ref.summary()
+        console.print(
+            f"COLMAP registered {len(ref.registered)} of {len(ref.images)} images "
+            f"({ref.models} model(s), {ref.points3d} points) in {ref.duration_s:.1f} s"
+        )
+        if args.output:
+            from evo.tools import file_interface
+
+            file_interface.write_tum_trajectory_file(args.output, ref.trajectory)
+            out["reference_tum"] = args.output
+        if args.est:
+            res = ev.evaluate_against_colmap(ref, args.est, ev.TrajectoryFormat(args.format), ev.Alignment(args.align))
+            ev.render_result(res, console)
+            out["ate"] = res.to_json()
+    else:
+        res = ev.evaluate(
+            ev.Metric(args.what),
+            args.est,
+            args.gt,
+            ev.TrajectoryFormat(args.format),
+            ev.Alignment(args.align),
+            ev.PoseRelation(args.relation),
+            ref_format=args.gt_format,
+            delta=args.delta,
+            max_diff_s=args.max_diff,
+        )
+        ev.render_result(res, console)
+        out = res.to_json()
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+def _graph_source_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", nargs="?", help="session directory")
+    p.add_argument("--live", metavar="ENDPOINT", help="a running backend instead, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--prefix", default="msn", help="--live: the backend's key prefix")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="--live: how long to wait for a reply")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -122,26 +246,80 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="rebuild the graph from the run directory's journal")
     s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
     s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
+    s.add_argument("--no-mapping", action="store_true", help="do not start the mapping node (pose graph only)")
     s.set_defaults(func=cmd_serve)
 
-    i = sub.add_parser("inspect", help="summarize a session directory")
-    i.add_argument("run_dir")
+    mp = sub.add_parser("map", help="run the mapping node alone (serve starts one), connected to a backend")
+    mp.add_argument("--connect", action="append", required=True, help="the backend's Zenoh endpoint (repeatable)")
+    mp.add_argument("--config", help="config preset (default configs/default.yaml)")
+    mp.add_argument("--run-dir", help="where frozen submaps are offloaded and saved at exit")
+    mp.add_argument("--parent-pid", type=int, help="stop when this process is gone (set by serve)")
+    mp.set_defaults(func=cmd_map)
+
+    i = sub.add_parser("inspect", help="report on a session directory or a live backend; .rrd and PNG output")
+    _graph_source_args(i)
     i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.add_argument("--key", help="one node: x:ROBOT:ID, xL:ID (L a robot label), x:ID or an integer key")
+    i.add_argument("--worst", type=int, default=10, help="how many worst factors to list (default 10)")
+    i.add_argument("--rrd", help="write a Rerun recording here")
+    i.add_argument("--plot", help="write a PNG here (trajectory, error over time, loop decisions)")
+    i.add_argument("--gt", help="--plot: ground-truth trajectory to plot against (aligned with evo)")
+    i.add_argument("--gt-format", choices=["tum", "kitti", "euroc"], default="tum", help="format of --gt")
+    i.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="--gt: alignment")
+    i.add_argument("--robot", help="--plot: which robot's trajectory (default: the first)")
     i.set_defaults(func=cmd_inspect)
+
+    x = sub.add_parser("export", help="export a session's graph (g2o) or trajectory (tum, kitti), or a dot graph")
+    _graph_source_args(x)
+    x.add_argument("--format", choices=["g2o", "tum", "kitti", "dot"], required=True)
+    x.add_argument("--output", help="file to write (default: standard output)")
+    x.add_argument("--robot", help="tum/kitti: which robot (default: the first)")
+    x.set_defaults(func=cmd_export)
+
+    e = sub.add_parser("eval", help="trajectory error with evo (ate, rpe) or a COLMAP reference (colmap)")
+    esub = e.add_subparsers(dest="what", required=True)
+    for name, text in (("ate", "absolute trajectory error"), ("rpe", "relative pose error")):
+        m = esub.add_parser(name, help=text)
+        m.add_argument("est", help="estimated trajectory")
+        m.add_argument("gt", help="reference trajectory")
+        m.add_argument("--format", choices=["tum", "kitti", "euroc"], default="tum", help="trajectory format")
+        m.add_argument("--gt-format", choices=["tum", "kitti", "euroc"], help="reference format (default --format)")
+        m.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="alignment (default se3)")
+        m.add_argument("--relation", choices=["trans", "angle_deg", "full"], default="trans", help="pose relation")
+        m.add_argument("--delta", type=int, default=1, help="rpe: frames between the poses of a pair")
+        m.add_argument("--max-diff", type=float, default=0.01, help="max stamp difference to associate (s)")
+        m.add_argument("--json", action="store_true", help="print one JSON object last")
+        m.set_defaults(func=cmd_eval)
+    c = esub.add_parser("colmap", help="COLMAP reference trajectory from RGB images (pycolmap, CPU)")
+    c.add_argument("images", help="folder of RGB images (sorted by name)")
+    c.add_argument("--est", help="estimate to align to it with --align (one pose per image, in name order)")
+    c.add_argument("--format", choices=["tum", "kitti", "euroc"], default="tum", help="format of --est")
+    c.add_argument("--align", choices=["se3", "sim3", "none"], default="sim3", help="alignment (default sim3)")
+    c.add_argument("--output", help="write the reference trajectory here (TUM, stamps are image indices)")
+    c.add_argument("--work-dir", help="keep COLMAP's database and model here (default: a temporary folder)")
+    c.add_argument("--max-image-size", type=int, default=640, help="downscale images to this long side (px)")
+    c.add_argument("--max-features", type=int, default=2048, help="SIFT features per image")
+    c.add_argument("--matching", choices=["sequential", "exhaustive"], default="sequential")
+    c.add_argument("--overlap", type=int, default=10, help="sequential matching: neighbours per image")
+    c.add_argument("--threads", type=int, default=2)
+    c.add_argument("--json", action="store_true", help="print one JSON object last")
+    c.set_defaults(func=cmd_eval)
 
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
     b.add_argument(
         "what",
-        choices=["pgo", "transport", "loops", "mapping"],
+        choices=["pgo", "transport", "loops", "mapping", "tracking"],
         help="pgo: in-process vs bare iSAM2 and batch LM; transport: the same over Zenoh; "
         "loops: the simulator's robot with false loop candidates, against accept-all, GNC and an oracle; "
-        "mapping: neural submaps on an RGB-D folder, held-out view synthesis",
+        "mapping: neural submaps on an RGB-D folder, held-out view synthesis; "
+        "tracking: the optical-flow tracker on an RGB-D folder, local window vs frame-to-keyframe",
     )
     b.add_argument("path", help="pose-graph file (g2o or TORO), or a trajectory for loops")
     b.add_argument("--format", choices=["kitti", "tum"], default="kitti", help="loops: trajectory format")
     b.add_argument("--outliers", type=float, default=0.5, help="loops: share of false loop candidates")
     b.add_argument("--seed", type=int, default=0, help="loops: simulator seed")
     b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
+    b.add_argument("--stride", type=int, default=1, help="tracking: use every N-th frame")
     b.add_argument("--config", help="config preset (default configs/default.yaml)")
     b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
