@@ -106,6 +106,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         listen=args.listen or None,
         zenoh_file=args.zenoh_config,
         mapping=not args.no_mapping,
+        rerun=args.rerun,
     )
 
 
@@ -247,6 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
     s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
     s.add_argument("--no-mapping", action="store_true", help="do not start the mapping node (pose graph only)")
+    s.add_argument("--rerun", metavar="DEST", help="stream the graph live to a .rrd file or a loopback viewer "
+                   "(rerun+http://127.0.0.1:9876/proxy); never spawns one")  # fmt: skip
     s.set_defaults(func=cmd_serve)
 
     mp = sub.add_parser("map", help="run the mapping node alone (serve starts one), connected to a backend")

@@ -22,10 +22,19 @@ class BackendProcess:
     """``msn-backend serve`` as a child process, ended by its PID in :meth:`stop` (also from ``with``)."""
 
     def __init__(
-        self, run_dir: Path, port: int, *, resume: bool = False, config: Path | None = None, mapping: bool = False
+        self,
+        run_dir: Path,
+        port: int,
+        *,
+        resume: bool = False,
+        config: Path | None = None,
+        mapping: bool = False,
+        extra_args: list[str] | None = None,
     ):
-        """``mapping=False`` (pose-graph tests and benchmarks) starts no mapping node, so no torch process."""
+        """``mapping=False`` (pose-graph tests and benchmarks) starts no mapping node, so no torch process;
+        ``extra_args`` go to ``serve`` as they are (e.g. ``["--rerun", "live.rrd"]``)."""
         self.run_dir, self.port, self.resume, self.config, self.mapping = run_dir, port, resume, config, mapping
+        self.extra_args = list(extra_args or [])
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
         run_dir = Path(run_dir)
@@ -48,6 +57,7 @@ class BackendProcess:
             cmd.append("--no-mapping")
         if self.config:
             cmd += ["--config", str(self.config)]
+        cmd += self.extra_args
         self._out = open(self.log, "w")  # noqa: SIM115 (lives as long as the process)
         self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout

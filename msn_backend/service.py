@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import msgspec
 import numpy as np
@@ -33,6 +34,9 @@ from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaE
 from msn_backend.storage.session import CONFIG
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
 
+if TYPE_CHECKING:
+    from msn_backend.viz.rerun_live import LiveRecording
+
 log = logging.getLogger(__name__)
 
 MAX_BATCH = 256
@@ -42,8 +46,10 @@ CHANNEL = 100_000
 
 
 class GraphNode:
-    def __init__(self, cfg: Config, backend: Backend, session: zenoh.Session):
+    def __init__(self, cfg: Config, backend: Backend, session: zenoh.Session, rerun: LiveRecording | None = None):
         self.cfg = cfg
+        self.rerun = rerun
+        """``serve --rerun``: logged from the main loop after publishing, throttled (never in a Zenoh callback)."""
         self.backend = backend
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
@@ -78,6 +84,10 @@ class GraphNode:
             summary = self.backend.close()
             self._publish_poses()  # the final refinement
             self._publish_acks(force=True)
+            if self.rerun is not None:
+                self.rerun.update(self.backend, self._published_version, force=True)
+                print(f"msn-backend rerun: {json.dumps(self.rerun.close())}", flush=True)
+                self.rerun = None
             print(f"msn-backend stopped: {json.dumps(summary)}", flush=True)
             token.undeclare()
             return 0
@@ -104,6 +114,8 @@ class GraphNode:
         self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
         self._publish_poses()  # what an applied refinement moved
         self._publish_acks()
+        if self.rerun is not None:  # throttled: most calls return at once
+            self.rerun.update(self.backend, self._published_version)
         busy = bool(samples)
         if samples_only:
             return busy
@@ -274,7 +286,13 @@ def serve(
     listen: list[str] | None = None,
     zenoh_file: str | Path | None = None,
     mapping: bool = True,
+    rerun: str | None = None,
 ) -> int:
+    """``rerun``: a ``.rrd`` path or a loopback viewer address to stream the graph to (see ``rerun_live``)."""
+    if rerun is not None:  # imported only here: rerun costs half a second to import
+        from msn_backend.viz.rerun_live import LiveRecording, parse_destination
+
+        parse_destination(rerun)  # a bad destination fails before anything opens
     # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
     # The session opens first, so a busy port leaves no half-made run directory behind.
     zc = zenoh_config(cfg.zenoh, listen=listen, config_file=zenoh_file)
@@ -287,7 +305,13 @@ def serve(
     except BaseException:
         session.close()
         raise
-    node = GraphNode(cfg, backend, session)
+    try:
+        live = LiveRecording.open(rerun, backend.session.path if backend.session else None) if rerun else None
+    except BaseException:
+        session.close()
+        backend.close()
+        raise
+    node = GraphNode(cfg, backend, session, rerun=live)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
     mapper = None
@@ -297,5 +321,7 @@ def serve(
     try:
         return node.run()
     finally:
+        if node.rerun is not None:  # run() failed before closing it
+            node.rerun.close()
         if mapper is not None:
             mapper.stop()

@@ -40,6 +40,7 @@ class MapperConfig:
     lr: float = doc(1e-2, "Adam learning rate of the planes.")
     mlp_lr: float = doc(1e-2, "Adam learning rate of the decoder MLP.")
     depth_weight: float = doc(1.0, "Weight of the metric depth L1 against the photometric L2.")
+    free_space_weight: float = doc(1.0, "Weight of the loss that empties space in front of the measured surface.")
     # Memory
     max_resident_mb: float = doc(
         128.0, "Frozen submaps' fields kept in memory; beyond it the least recently used go to disk."

@@ -17,8 +17,16 @@ import torch
 from msn_backend.submaps.allocation import AllocationReason, Allocator
 from msn_backend.submaps.config import MapperConfig
 from msn_backend.submaps.field import TriPlaneField
-from msn_backend.submaps.losses import depth_l1, distillation, photometric_l2
-from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, ray_z_scale, render_rays, sample_depths
+from msn_backend.submaps.losses import depth_l1, distillation, free_space, photometric_l2
+from msn_backend.submaps.render import (
+    Pinhole,
+    camera_rays,
+    pixel_grid,
+    ray_z_scale,
+    render_rays,
+    sample_depths,
+    surface_depth,
+)
 from msn_backend.submaps.submap import Submap, SubmapState, field_nbytes
 
 
@@ -193,6 +201,8 @@ class Mapper:
         rgb_gt, depth_gt = rgb_gt.to(dev), depth_gt.to(dev)
         out = render_rays(s.field, o, d, t)
         loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)
+        if c.free_space_weight > 0:
+            loss = loss + c.free_space_weight * free_space(out.occupancy, t, depth_gt, c.depth_band)
         teacher = self.teacher()
         if teacher is not None:
             x = (o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3)
@@ -299,7 +309,7 @@ class Mapper:
             # Coarse pass for where the surface is, then the training-time sample layout around it.
             t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
             coarse = render_rays(s.field, oo, dd, t)
-            guess = torch.where(coarse.opacity > 0.5, coarse.depth / coarse.opacity.clamp_min(1e-6), 0.0)
+            guess = torch.where(coarse.opacity > 0.5, surface_depth(coarse, t), 0.0)
             t = sample_depths(
                 len(oo), c.samples, c.near_m, c.far_m, depth=guess.cpu(), depth_band=c.depth_band, perturb=False
             ).to(dev)

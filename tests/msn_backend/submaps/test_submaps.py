@@ -8,8 +8,16 @@ import torch
 from msn_backend.submaps.allocation import AllocationReason, Allocator, allocation_needed, visible_share
 from msn_backend.submaps.config import FieldConfig
 from msn_backend.submaps.field import TriPlaneField, contract, plane_coordinates
-from msn_backend.submaps.losses import normalized_depth, photometric_l2
-from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, render_rays, sample_depths
+from msn_backend.submaps.losses import free_space, normalized_depth, photometric_l2
+from msn_backend.submaps.render import (
+    Pinhole,
+    camera_rays,
+    composite,
+    pixel_grid,
+    render_rays,
+    sample_depths,
+    surface_depth,
+)
 from msn_backend.submaps.submap import Submap, distill_step, render_view
 
 CAM = Pinhole(fx=40.0, fy=40.0, cx=32.0, cy=24.0, width=64, height=48)
@@ -165,3 +173,26 @@ def test_distillation_moves_the_student_and_never_the_teacher():
     for k, v in teacher.field.state_dict().items():
         assert torch.equal(v, frozen[k]), k
     assert all(p.grad is None for p in teacher.field.parameters())
+
+
+def test_surface_depth_finds_the_surface_behind_a_faint_floater():
+    t = torch.linspace(0.1, 4.0, 40)[None]
+    occupancy = torch.zeros(1, 40)
+    occupancy[0, 5] = 0.3  # a faint floater near 0.6 m
+    occupancy[0, 25:] = 1.0  # the wall from t[25] on
+    out = composite(occupancy, torch.ones(1, 40, 3), t)
+    mean = float(out.depth / out.opacity)
+    surface = float(surface_depth(out, t))
+    assert t[0, 24] <= surface <= t[0, 25]
+    assert mean < t[0, 25] - 0.5  # the weighted mean lands 0.6 m in front of the wall
+
+
+def test_free_space_loss_counts_only_samples_in_front_of_the_surface():
+    t = torch.tensor([[0.5, 1.0, 1.9, 2.0, 3.0]])
+    occupancy = torch.tensor([[0.5, 0.0, 0.9, 1.0, 1.0]], requires_grad=True)
+    depth = torch.tensor([2.0])
+    loss = free_space(occupancy, t, depth, band=0.1)  # in front: t < 1.8, so the first two samples
+    assert loss.item() == pytest.approx((0.5**2 + 0.0) / 2)
+    loss.backward()
+    assert occupancy.grad[0, 2:].abs().sum() == 0.0
+    assert float(free_space(occupancy, t, torch.tensor([0.0]), band=0.1)) == 0.0  # no depth, no claim
