@@ -64,7 +64,11 @@ class GraphConfig:
         "Sigma (rad, m) of the weak prior fixing a later robot's first pose until loops join it to the map.",
     )
     loop_kernel: RobustKernelKind = doc(RobustKernelKind.HUBER, "Robust kernel on loop-closure factors.")
-    loop_kernel_param: float = doc(1.345, "Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.")
+    loop_kernel_param: float = doc(
+        4.1,
+        "Kernel parameter (Huber/Cauchy k, DCS phi), whitened units; it bounds the norm of the whole 6-DoF"
+        " error, so 4.1 = sqrt(chi2_6 at 0.99) leaves ~99% of calibrated true loops at full weight.",
+    )
     damping_sigma: float = doc(1e3, "Sigma of the damping prior added near a key after an indeterminant system.")
     change_tolerance: float = doc(1e-6, "A key counts as changed (and is published) when it moved more than this.")
     planar_lift_sigma: float = doc(1e-4, "Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.")

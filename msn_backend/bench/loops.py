@@ -3,6 +3,13 @@
 Everything runs in one process on the same candidates: the backend's layered loop closure (ours), accept-all,
 GTSAM's GNC over the whole graph, and an oracle that keeps only the true loops (batch optimum). ATE is the
 translation RMSE after SE(3) alignment, computed with evo.
+
+The oracle uses the same factors as ours, robust kernel included, so ``ate_ratio`` measures the rejection
+layers and the incremental solver, not the factor model. GTSAM's GNC drops every robust kernel (its optimizer
+replaces a Robust noise model by its Gaussian part), so ``ate_oracle_gaussian_m`` (true loops, no kernel) is
+what GNC reaches when it classifies every loop right. ``loop_nees_per_dof`` checks the verifier's covariances
+against ground truth (1 when calibrated) and ``true_loops_beyond_kernel`` is the share of true loops the
+kernel down-weights.
 """
 
 from __future__ import annotations
@@ -19,10 +26,11 @@ from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
 
 from factors.builders import between_record, graph_from_records, msg_from_pose3, pose3_from_msg
-from factors.records import FactorKind, FactorRecord
+from factors.records import FactorKind, FactorRecord, RobustKernelKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
 from msn_backend.config import Config
+from msn_backend.loops import gates
 from msn_backend.loops.closer import Loop, LoopStatus
 
 Progress = Callable[[int, int], None]
@@ -56,11 +64,13 @@ def _gnc(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
     return gtsam.GncLMOptimizer(graph_from_records(records), initial, params).optimize()
 
 
-def loop_record(i: int, lp: Loop, cfg: Config) -> FactorRecord:
+def loop_record(i: int, lp: Loop, cfg: Config, kernel: bool = True) -> FactorRecord:
+    """The loop's factor as the backend builds it; ``kernel=False`` leaves the robust kernel off."""
     g = cfg.graph
+    kind = g.loop_kernel if kernel else RobustKernelKind.NONE
     return between_record(
-        i, FactorKind.LOOP, lp.key_from, lp.key_to, msg_from_pose3(lp.T_from_to), lp.covariance, g.loop_kernel,
-        g.loop_kernel_param, lp.origin,
+        i, FactorKind.LOOP, lp.key_from, lp.key_to, msg_from_pose3(lp.T_from_to), lp.covariance, kind,
+        g.loop_kernel_param if kernel else 0.0, lp.origin,
     )  # fmt: skip
 
 
@@ -119,9 +129,19 @@ def run(
     next_id = max(r.id for r in backend.core.records) + 1
     cand_records = [loop_record(next_id + i, lp, cfg) for i, lp in enumerate(loops)]
     true_records = [r for r, t in zip(cand_records, truth, strict=True) if t]
+    true_gaussian = [
+        loop_record(r.id, lp, cfg, kernel=False) for r, lp, t in zip(cand_records, loops, truth, strict=True) if t
+    ]
+    # The measured loops' errors against ground truth, in their own covariances.
+    true_d2 = [
+        gates.residual_d2(lp.T_from_to, lp.covariance, gtsam.Pose3(sim.gt_T_query_match(lp.id_from, lp.id_to)))
+        for lp, t in zip(loops, truth, strict=True)
+        if t
+    ]
 
     t0 = time.perf_counter()
     oracle = batch_solve(base + true_records, odo_values)
+    oracle_gaussian = batch_solve(base + true_gaussian, odo_values)
     accept_all = batch_solve(base + cand_records, odo_values)
     baselines_s = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -155,8 +175,11 @@ def run(
         "ate_ours_m": ate_ours,
         "ate_oracle_m": ate_oracle,
         "ate_ratio": ate_ours / ate_oracle if ate_oracle > 0 else float("nan"),
+        "ate_oracle_gaussian_m": ate_m(gt, _matrices(oracle_gaussian, keys)),
         "ate_accept_all_m": ate_m(gt, _matrices(accept_all, keys)),
         "ate_gnc_m": ate_m(gt, _matrices(gnc, keys)) if gnc is not None else float("nan"),
+        "loop_nees_per_dof": float(np.mean(true_d2)) / 6 if true_d2 else float("nan"),
+        "true_loops_beyond_kernel": _beyond_kernel(true_d2, cfg),
         "p50_update_ms": float(np.percentile(backend.update_latencies_s, 50) * 1e3),
         "p99_update_ms": float(np.percentile(backend.update_latencies_s, 99) * 1e3),
         "place_query_ms_at_size": _query_time(backend),
@@ -168,6 +191,14 @@ def run(
     if gnc_error:
         out["gnc_error"] = gnc_error
     return out
+
+
+def _beyond_kernel(d2: list[float], cfg: Config) -> float:
+    """Share of the loops whose whitened error norm exceeds the kernel parameter (Huber/Cauchy down-weight)."""
+    g = cfg.graph
+    if not d2 or g.loop_kernel is RobustKernelKind.NONE:
+        return 0.0 if d2 else float("nan")
+    return float(np.mean(np.sqrt(d2) > g.loop_kernel_param))
 
 
 def _query_time(backend: Backend, sizes=(100_000,)) -> dict[str, float]:

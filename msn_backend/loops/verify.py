@@ -4,9 +4,12 @@ Place recognition only says two keyframes look alike; one wrong loop closure ben
 candidate is accepted only if enough local feature matches agree on one rigid motion, found by RANSAC
 (3D-3D where both keyframes have depth, PnP where only one has), and the motion comes back with a
 covariance for the loop factor: 6x6 in GTSAM tangent order ``[rot, trans]`` for the right perturbation
-``T_query_match * Exp(xi)``.
+``T_query_match * Exp(xi)``. The 3D-3D pose is refitted with weights from a range-dependent noise model
+estimated from the inliers' own residuals, so it is as accurate as the data allows and its covariance holds
+about every axis (NEES ~1 per DoF on the KITTI simulator); a robust kernel on the loop factor then only has
+to act on what is beyond that noise.
 
-Pure core code: numpy and OpenCV only, no transport, no file system.
+Pure core code: numpy, SciPy and OpenCV only, no transport, no file system.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from scipy.optimize import nnls
 
 from msn_backend.schema import Intrinsics, LocalFeatures
 
@@ -36,6 +40,10 @@ MIN_SAMPLE_AREA_M2 = 1e-6
 """Triangle area below which a 3-point RANSAC sample is collinear and gives no rotation."""
 PNP_CONFIDENCE = 0.999999
 """OpenCV stops early only once this confident; it must be < 1, so the configured count is a maximum."""
+VARIANCE_REFITS = 2
+"""Rounds of (estimate the range-dependent noise model, weighted refit) after the inliers are fixed."""
+MAX_WEIGHT_RATIO = 100.0
+"""Largest ratio of the weights of two 3D-3D inliers (a factor of 10 in residual sigma)."""
 _BLOCK = 1 << 21
 """Elements per block of the pairwise distance and hypothesis scoring arrays (bounds memory)."""
 
@@ -191,9 +199,8 @@ class _Fit:
     T: np.ndarray
     inliers: np.ndarray
     """(M,) bool over the usable matches."""
-    H: np.ndarray
-    """6x6 Gauss-Newton Hessian (unit weights) at T over the inliers."""
-    sigma2: float
+    information: np.ndarray
+    """6x6 information matrix (inverse covariance) of T from the inliers, noise scale and floors applied."""
     residual_rms: float
 
 
@@ -234,15 +241,12 @@ def verify(query: FeatureSet, match: FeatureSet, cfg: LoopConfig, seed: int) -> 
         P = match.points_cam[use[:, 1]].astype(np.float64)
         Q = query.points_cam[use[:, 0]].astype(np.float64)
         fit = _fit_3d3d(P, Q, cfg, rng)
-        sigma_floor2 = SIGMA_FLOOR_M**2
     elif kind is _Kind.PNP:
         P = match.points_cam[use[:, 1]].astype(np.float64)
         fit = _fit_pnp(P, query.keypoints[use[:, 0]].astype(np.float64), query.intrinsics, cfg, rng)
-        sigma_floor2 = SIGMA_FLOOR_PX**2
     else:
         P = query.points_cam[use[:, 0]].astype(np.float64)
         fit = _fit_pnp(P, match.keypoints[use[:, 1]].astype(np.float64), match.intrinsics, cfg, rng)
-        sigma_floor2 = SIGMA_FLOOR_PX**2
     if isinstance(fit, str):
         return _rejected(method, fit, n_matches)
 
@@ -256,7 +260,7 @@ def verify(query: FeatureSet, match: FeatureSet, cfg: LoopConfig, seed: int) -> 
         return rejected(f"{n_in} inliers < {cfg.min_inliers}")
     if ratio < cfg.min_inlier_ratio:
         return rejected(f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio:.2f} ({n_in} of {n_use})")
-    cov = _covariance(fit.H, max(fit.sigma2, sigma_floor2))
+    cov = _covariance(fit.information)
     if isinstance(cov, str):
         return rejected(f"degenerate geometry: {cov}")
     T = fit.T
@@ -302,7 +306,8 @@ def _kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fit_3d3d(P: np.ndarray, Q: np.ndarray, cfg: LoopConfig, rng: np.random.Generator) -> _Fit | str:
-    """RANSAC over 3-point samples, all hypotheses scored at once; refit on inliers, re-score, refit, gate, refit."""
+    """RANSAC over 3-point samples, all hypotheses scored at once; refit on inliers, re-score, refit, gate, refit;
+    then a refit weighted by the range-dependent noise the inliers show, whose covariance the loop factor gets."""
     m = len(P)
     thr = cfg.ransac_inlier_m + cfg.ransac_inlier_rel * np.linalg.norm(Q, axis=1)
     sample = np.argpartition(rng.random((cfg.ransac_iterations, m)), 2, axis=1)[:, :3]
@@ -335,12 +340,67 @@ def _fit_3d3d(P: np.ndarray, Q: np.ndarray, cfg: LoopConfig, rng: np.random.Gene
         if step == 1 and np.array_equal(nxt, inliers):
             break
         inliers = nxt  # the last set fitted on is the one reported, so pose, residuals and covariance agree
-    n = int(inliers.sum())
-    r = P[inliers] @ R1.T + t1 - Q[inliers]
-    A = np.concatenate([-_skew(P[inliers]), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)  # R drops out of J^T J
-    H = A.reshape(-1, 6).T @ A.reshape(-1, 6)
-    sse = float((r * r).sum())
-    return _Fit(_pose(R1, t1), inliers, H, sse / max(3 * n - 6, 1), math.sqrt(sse / n))
+    Pi, Qi = P[inliers], Q[inliers]
+    R1, t1, var = _weighted_refit(Pi, Qi, R1, t1)
+    n = len(Pi)
+    r = Pi @ R1.T + t1 - Qi
+    r2 = (r * r).sum(1)
+    # The residual scale the variance model leaves, ~1 when it fits; floored per match, so that near-perfect
+    # data cannot yield absurdly tight loop covariances.
+    scale = float((r2 / var).sum()) / max(3 * n - 6, 1)
+    w = 1.0 / np.maximum(scale * var, SIGMA_FLOOR_M**2)
+    A = np.concatenate([-_skew(Pi), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)  # R drops out of J^T J
+    Aw = (A * np.sqrt(w)[:, None, None]).reshape(-1, 6)
+    return _Fit(_pose(R1, t1), inliers, Aw.T @ Aw, math.sqrt(float(r2.sum()) / n))
+
+
+def _weighted_refit(
+    P: np.ndarray, Q: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refit on the inliers weighted by a range-dependent noise model estimated from their own residuals.
+
+    Depth sensors measure far points worse (stereo, RGB-D, lidar alike), and far points carry most of the
+    rotation: an unweighted fit lets the noisiest points steer the rotation, and its covariance (one pooled
+    sigma) is then too tight about some axes and too loose about others. Returns R, t and the per-match
+    residual variance (m^2 per axis) of the model, up to the scale the caller estimates.
+    """
+    for _ in range(VARIANCE_REFITS):
+        r = P @ R.T + t - Q
+        var = _residual_variance(P, Q, (r * r).sum(1))
+        R, t = _kabsch_weighted(P, Q, 1.0 / var)
+    r = P @ R.T + t - Q
+    return R, t, _residual_variance(P, Q, (r * r).sum(1))
+
+
+def _residual_variance(P: np.ndarray, Q: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """Per-axis variance of each residual R p + t - q as a fitted function of the two points' ranges.
+
+    Each side's noise sigma is modelled as a + b * range, so the residual's variance per axis is
+    sum over both sides of a^2 + 2ab range + b^2 range^2: linear in (a^2, ab, b^2), fitted by non-negative
+    least squares to |r|^2 / 3. Clipped to at most MAX_WEIGHT_RATIO between the best and the worst match, so
+    a poorly determined model (few inliers) cannot hand one match all the weight.
+    """
+    rp, rq = np.linalg.norm(P, axis=1), np.linalg.norm(Q, axis=1)
+    X = np.stack([np.full_like(rp, 2.0), rp + rq, rp * rp + rq * rq], axis=1)
+    scale = X.max(0)  # column scaling keeps NNLS well conditioned
+    c, _ = nnls(X / scale, r2 / 3.0)
+    var = X @ (c / scale)
+    top = float(var.max())
+    if not top > 0:
+        return np.ones_like(r2)
+    return np.maximum(var, top / MAX_WEIGHT_RATIO)
+
+
+def _kabsch_weighted(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R (det +1) and t minimising sum w_i |R p_i + t - q_i|^2."""
+    w = w / w.sum()
+    cp, cq = w @ P, w @ Q
+    C = ((P - cp) * w[:, None]).T @ (Q - cq)
+    U, _, Vt = np.linalg.svd(C)
+    V = Vt.T
+    D = np.array([1.0, 1.0, -1.0 if np.linalg.det(V) * np.linalg.det(U) < 0 else 1.0])
+    R = (V * D) @ U.T
+    return R, cq - R @ cp
 
 
 def _score_terms(P: np.ndarray, Q: np.ndarray, thr2: np.ndarray) -> np.ndarray:
@@ -436,7 +496,8 @@ def _fit_pnp(
     J = d_proj @ d_point
     H = J.reshape(-1, 6).T @ J.reshape(-1, 6)
     sse = float((err[inliers] ** 2).sum())
-    return _Fit(_pose(R, t), inliers, H, sse / max(2 * n - 6, 1), math.sqrt(sse / n))
+    sigma2 = max(sse / max(2 * n - 6, 1), SIGMA_FLOOR_PX**2)
+    return _Fit(_pose(R, t), inliers, H / sigma2, math.sqrt(sse / n))
 
 
 def _reprojection(P: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray, k: Intrinsics) -> np.ndarray:
@@ -451,8 +512,8 @@ def _reprojection(P: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray, k
 # -- covariance and SE(3) helpers ------------------------------------------------------------------------
 
 
-def _covariance(H: np.ndarray, sigma2: float) -> np.ndarray | str:
-    """sigma^2 H^-1, symmetric positive definite, or why the inliers do not constrain the pose."""
+def _covariance(H: np.ndarray) -> np.ndarray | str:
+    """H^-1 of an information matrix, symmetric positive definite, or why the inliers do not constrain the pose."""
     d = np.sqrt(np.diag(H))
     if not np.all(d > 0):
         return "Hessian is rank-deficient"
@@ -460,7 +521,7 @@ def _covariance(H: np.ndarray, sigma2: float) -> np.ndarray | str:
     ev = np.linalg.eigvalsh(Hs)
     if ev[0] <= 0 or ev[-1] / ev[0] > MAX_CONDITION:
         return f"Hessian condition number {ev[-1] / max(ev[0], 1e-300):.2g} > {MAX_CONDITION:.0e} (collinear inliers?)"
-    cov = sigma2 * np.linalg.inv(Hs) / d[:, None] / d[None, :]
+    cov = np.linalg.inv(Hs) / d[:, None] / d[None, :]
     cov = 0.5 * (cov + cov.T)
     rot_sigma = math.sqrt(float(np.linalg.eigvalsh(cov[:3, :3])[-1]))
     if rot_sigma > MAX_ROT_SIGMA_RAD:

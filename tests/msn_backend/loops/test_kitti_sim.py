@@ -1,13 +1,16 @@
 """Place recognition, RANSAC and the rejection layers on the simulator's KITTI robot (real trajectory)."""
 
+import gtsam
 import numpy as np
 
 from factors.records import FactorKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
 from msn_backend.bench.loops import ate_m, batch_solve, loop_record
+from msn_backend.config import GraphConfig, LoopConfig
 from msn_backend.inspect import summarize
 from msn_backend.loops.closer import LoopSource, LoopStatus
+from msn_backend.loops.verify import FeatureSet, VerifyMethod, verify
 from msn_backend.schema import LoopCandidate
 from tests.conftest import data_file
 
@@ -88,3 +91,35 @@ def test_a_front_end_loop_candidate_is_verified_by_the_backend(cfg):
         assert lp.numbers["inliers"] >= cfg.loops.min_inliers
         assert sim.is_true_loop(lp.id_from, lp.id_to, lp.T_from_to.matrix())
         assert lp.status is LoopStatus.ACCEPTED, lp.reason
+
+
+def test_verified_loop_covariances_are_calibrated_and_the_kernel_spares_true_loops():
+    """On KITTI 00's true revisits (depth noise grows with range), the verifier's covariance must describe its
+    error: NEES ~1 per DoF in total and about each axis. And the default robust kernel, which bounds the norm
+    of the whole whitened 6-DoF error, must leave nearly every true loop at full weight (the 1-D Huber
+    constant 1.345 down-weighted ~95% of them and pulled KITTI 00's ATE 4% above GNC's)."""
+    T = read_trajectory(data_file("trajectories/kitti_odometry_gt/00.txt"), TrajectoryFormat.KITTI)
+    sim = Simulator(T, SimConfig(outliers=0.0, seed=0))
+    cfg = LoopConfig()
+
+    def features(k: int) -> FeatureSet:
+        o = sim.observations[k]
+        return FeatureSet(o.keypoints, o.descriptors, o.points_cam, np.ones(len(o.landmark_ids), bool), sim.intrinsics)
+
+    d2, z = [], []
+    for r in sim.true_revisits[::2]:
+        v = verify(features(r.query_id), features(r.match_id), cfg, seed=r.query_id)
+        assert v.accepted and v.method is VerifyMethod.RIGID_3D3D, v.reason
+        gt = gtsam.Pose3(sim.gt_T_query_match(r.query_id, r.match_id))
+        xi = gtsam.Pose3.Logmap(gt.between(gtsam.Pose3(v.T_query_match)))
+        d2.append(float(xi @ np.linalg.solve(v.covariance, xi)))
+        z.append(xi / np.sqrt(np.diag(v.covariance)))
+    d2 = np.asarray(d2)
+    nees = float(d2.mean()) / 6
+    axis_var = np.var(z, axis=0)
+    beyond = float(np.mean(np.sqrt(d2) > GraphConfig().loop_kernel_param))
+    print(f"{len(d2)} loops: NEES {nees:.2f}/DoF, per-axis {np.round(axis_var, 2)}, {beyond:.1%} beyond the kernel")
+    assert len(d2) >= 150
+    assert 0.8 < nees < 1.25, nees  # a 2x overconfident covariance would read ~2
+    assert np.all((axis_var > 0.6) & (axis_var < 1.6)), axis_var
+    assert beyond <= 0.05, beyond

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from msn_backend.config import LoopConfig
-from msn_backend.loops.verify import FeatureSet, VerifyMethod, match_descriptors, verify
+from msn_backend.loops.verify import FeatureSet, VerifyMethod, _skew, match_descriptors, verify
 from msn_backend.schema import Array, Intrinsics, LocalFeatures
 
 K = Intrinsics(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
@@ -350,6 +350,46 @@ def test_covariance_is_consistent_with_the_spread_of_estimates(loop_cfg, query_d
     mean = float(np.mean(nees))
     print(f"mean NEES {mean:.2f} over {trials} trials (query depth {query_depth}, match depth {match_depth})")
     assert 3.0 < mean < 12.0, mean
+
+
+def test_3d3d_with_range_dependent_noise_reaches_the_cramer_rao_bound_and_stays_calibrated(loop_cfg):
+    """Depth noise that grows with range (sigma = 5 mm + 0.5 % of range per side, points 2-40 m away).
+
+    The weighted refit must be efficient: its errors, measured in the Fisher information of the true noise
+    model, average ~6 (one per DoF). An unweighted Kabsch fit lets the noisy far points steer and lands at
+    1.66 per DoF here. Its covariance must stay calibrated in total and about every axis.
+    """
+    rng = np.random.default_rng(21)
+    cand = rng.uniform([-20, -8, 2], [20, 8, 40], size=(400, 3))
+    points = cand[cand[:, 2] > 0.5 * np.abs(cand[:, 0])][:150]
+    points_q = apply(T_TRUE, points)
+    sigma_m = 0.005 + 0.005 * np.linalg.norm(points, axis=1)
+    sigma_q = 0.005 + 0.005 * np.linalg.norm(points_q, axis=1)
+    n = len(points)
+    A = np.concatenate([-_skew(points), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)
+    fisher = np.einsum("nij,nik,n->jk", A, A, 1.0 / (sigma_m**2 + sigma_q**2))  # of the residual R p + t - q
+    efficiency, nees, z = [], [], []
+    for i in range(120):
+        r = np.random.default_rng(2000 + i)
+        desc = descriptors(r, n, binary=False)
+        uv = np.zeros((n, 2), np.float32)  # 3D-3D ignores keypoints
+        noisy_q = points_q + r.normal(size=(n, 3)) * sigma_q[:, None]
+        noisy_m = points + r.normal(size=(n, 3)) * sigma_m[:, None]
+        query = FeatureSet(uv, desc, noisy_q.astype(np.float32), np.ones(n, bool), K)
+        match = FeatureSet(uv, desc, noisy_m.astype(np.float32), np.ones(n, bool), K)
+        v = verify(query, match, loop_cfg, seed=i)
+        assert v.accepted and v.method is VerifyMethod.RIGID_3D3D, v.reason
+        xi = log_error(v.T_query_match, T_TRUE)
+        efficiency.append(float(xi @ fisher @ xi))
+        nees.append(float(xi @ np.linalg.solve(v.covariance, xi)))
+        z.append(xi / np.sqrt(np.diag(v.covariance)))
+    per_dof = np.mean(efficiency) / 6
+    nees_dof = np.mean(nees) / 6
+    axis_var = np.var(z, axis=0)
+    print(f"efficiency {per_dof:.2f}/DoF, NEES {nees_dof:.2f}/DoF, per-axis {np.round(axis_var, 2)}")
+    assert per_dof < 1.3, per_dof  # the unweighted fit: 1.66 on this scene
+    assert 0.75 < nees_dof < 1.35, nees_dof
+    assert np.all((axis_var > 0.6) & (axis_var < 1.6)), axis_var
 
 
 # -- the message path and timing -------------------------------------------------------------------------
