@@ -21,8 +21,8 @@ graph:
   other_robot_prior_sigma: 1.0
   # Robust kernel on loop-closure factors.
   loop_kernel: huber
-  # Kernel parameter (Huber/Cauchy k, DCS phi), whitened units.
-  loop_kernel_param: 1.345
+  # Kernel parameter (Huber/Cauchy k, DCS phi), whitened units; it bounds the norm of the whole 6-DoF error, so 4.1 = sqrt(chi2_6 at 0.99) leaves ~99% of calibrated true loops at full weight.
+  loop_kernel_param: 4.1
   # Sigma of the damping prior added near a key after an indeterminant system.
   damping_sigma: 1000.0
   # A key counts as changed (and is published) when it moved more than this.
@@ -141,6 +141,8 @@ submaps:
   anchor_sigma: 0.001
   # Half size of a submap's bounds, centred this far in front of its anchor camera.
   half_extent_m: 2.0
+  # The mapping node resamples keyframes wider than this for training (0 keeps what was sent).
+  image_width: 320
   # Rays per training step.
   rays: 1024
   # Samples per training ray (and per ray of the fine rendering pass).
@@ -159,6 +161,8 @@ submaps:
   mlp_lr: 0.01
   # Weight of the metric depth L1 against the photometric L2.
   depth_weight: 1.0
+  # Weight of the loss that empties space in front of the measured surface.
+  free_space_weight: 1.0
   # Frozen submaps' fields kept in memory; beyond it the least recently used go to disk.
   max_resident_mb: 128.0
   # The previous submap teaches the active one on points in their overlap.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 from frontends.posegraph import PoseGraphError, plan, read_pose_graph
 
@@ -116,10 +117,55 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0 if summary["all_acked"] else 1
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Play a recorded sequence into a running backend: tracking (or reference poses), keyframes, odometry."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from frontends.readers import DatasetError, DatasetFormat, open_dataset
+    from frontends.replay import PoseSource, ReplayConfig, replay
+
+    try:
+        frames = open_dataset(args.path, DatasetFormat(args.format), stride=args.stride, start=args.start, end=args.end)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    cfg = ReplayConfig(
+        robot=args.robot,
+        source=args.source or f"replay-{args.robot}",
+        poses=PoseSource(args.poses),
+        descriptor=args.descriptor or "",
+        weights=args.weights,
+        rate_hz=args.rate,
+    )
+    bar = Progress(
+        TextColumn("replay"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[keyframes]} keyframes, {task.fields[fps]:.1f} frames/s"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    task = bar.add_task("replay", total=len(frames), keyframes=0, fps=0.0)
+    t0 = time.perf_counter()
+
+    def update(done: int, total: int, keyframes: int) -> None:
+        bar.update(task, completed=done, keyframes=keyframes, fps=done / max(time.perf_counter() - t0, 1e-9))
+
+    try:
+        with bar:
+            summary = replay(frames, args.connect or [DEFAULT_CONNECT], cfg, progress=update)
+    except (RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    out = {"path": args.path, "poses": args.poses, **summary.to_json()}
+    print(json.dumps(out))
+    return 0 if summary.all_acked else 1
+
+
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Open a recording as a front-end would and summarise it (frames, camera, depth, poses, stereo, descriptor)."""
-    import time
-
     from frontends.descriptors import DescriptorError, make_descriptor
     from frontends.readers import DatasetError, DatasetFormat, open_dataset
 
@@ -238,6 +284,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
     s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
     s.set_defaults(func=cmd_sim)
+    r = sub.add_parser("replay", help="play a recorded sequence into a running backend (tracking or reference poses)")
+    r.add_argument("path", help="dataset folder, bag, or transforms.json")
+    r.add_argument("--connect", action="append", help=f"backend endpoint (repeatable; default {DEFAULT_CONNECT})")
+    r.add_argument(
+        "--format",
+        default="auto",
+        choices=["auto", "rgbd-folder", "nerf", "tum", "euroc", "kitti", "rosbag"],
+        help="layout (default: detected from the files)",
+    )
+    r.add_argument("--poses", default="track", choices=["track", "reference"], help="tracker or the dataset's poses")
+    r.add_argument("--stride", type=int, default=1, help="use every n-th frame (default: 1)")
+    r.add_argument("--start", type=int, default=0, help="first frame (default: 0)")
+    r.add_argument("--end", type=int, help="stop before this frame (default: the last)")
+    r.add_argument("--robot", default="robot", help="robot name (default: robot)")
+    r.add_argument("--source", help="front-end id (default: replay-ROBOT)")
+    r.add_argument("--descriptor", choices=["vlad", "salad"], help="send a place-recognition descriptor per keyframe")
+    r.add_argument("--weights", help="checkpoint for --descriptor salad (dino_salad.ckpt); never downloaded")
+    r.add_argument("--rate", type=float, default=0.0, help="frames per second (default: as fast as tracking goes)")
+    r.set_defaults(func=cmd_replay)
     d = sub.add_parser("dataset", help="open a recording (TUM, EuRoC, KITTI, ROS bag, Open3D, NeRF) and summarise it")
     d.add_argument("path", help="dataset folder, bag, or transforms.json")
     d.add_argument(

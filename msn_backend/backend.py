@@ -32,7 +32,7 @@ from factors.builders import (
     record_from_relative,
 )
 from factors.covariance import isotropic
-from factors.keys import KeyScheme
+from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
@@ -852,8 +852,10 @@ class Backend:
         kinds: dict[str, int] = {}
         for r in self.core.records:
             kinds[r.kind.value] = kinds.get(r.kind.value, 0) + 1
+        kinds_of_keys = self.keys.split(self.core.keys())[0] if self.core.keys() else np.zeros(0)
         return {
-            "poses": len(self.core.keys()),
+            "poses": int((kinds_of_keys == ord(POSE_CHR)).sum()),
+            "submaps": int((kinds_of_keys == ord(SUBMAP_CHR)).sum()),
             "factors": len(self.core.records),
             "factors_by_kind": kinds,
             "error": self.core.error() if self.core.records else 0.0,

@@ -15,9 +15,27 @@ log = logging.getLogger("msn_backend")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from msn_backend.demo import demo_dataset, run_demo
+    from msn_backend.demo import GET_RGBD, RGBD_DEMO, demo_dataset, run_demo, run_rgbd_demo
 
     cfg = load_config(args.config)
+    rgbd = Path(args.data) / RGBD_DEMO
+    if not args.pose_graph and not args.dataset:
+        if rgbd.is_dir():
+            r = run_rgbd_demo(rgbd, Path(args.run_dir), args.config, args.overwrite, map_s=args.map_s)
+            rp = r["replay"]
+            print(
+                f"\n{rgbd.name}: {rp['frames']} frames tracked at {rp['frames_per_s']:.1f} frames/s, "
+                f"{rp['keyframes']} keyframes, all acknowledged: {rp['all_acked']}\n"
+                f"  trajectory error   ATE {100 * r['ate_rmse_m']:.2f} cm RMSE over {r['keyframes_in_graph']} "
+                f"keyframes (graph estimate vs the dataset's reference, SE(3)-aligned)\n"
+                f"  neural map         {r['submaps']} submap(s), {r['map_iterations']} training steps\n"
+                f"  held-out views     PSNR {r['psnr_db']:.2f} dB, {r['held_out_views']} frames no submap trained on "
+                f"(320x240, after {r['map_train_s']:.0f} s of training)\n"
+                f"  Rerun recording    {r['rrd']}  (rerun {r['rrd']})\n"
+                f"  session directory  {args.run_dir}  (msn-backend inspect {args.run_dir})"
+            )
+            return 0
+        print(GET_RGBD.format(path=rgbd), file=sys.stderr)
     path = Path(args.dataset) if args.dataset else demo_dataset(Path(args.data))
     r = run_demo(path, Path(args.run_dir), cfg, args.config, args.overwrite)
     s, b, sent = r["session"], r["backend"], r["sent"]
@@ -233,9 +251,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="start the backend, stream sphere2500 into it over Zenoh, summarize")
+    d = sub.add_parser(
+        "demo",
+        help="the whole system on the living-room RGB-D frames (tracking, graph, neural map), else a pose graph",
+    )
     d.add_argument("--data", default="../shared/data", help="shared data folder (default ../shared/data)")
-    d.add_argument("--dataset", help="pose-graph file to use instead of sphere2500")
+    d.add_argument("--dataset", help="pose-graph file to stream instead (implies --pose-graph)")
+    d.add_argument("--pose-graph", action="store_true", help="the pose-graph demo (sphere2500) even with RGB-D data")
+    d.add_argument("--map-s", type=float, default=60.0, help="RGB-D demo: seconds the map trains after the replay")
     d.add_argument("--config", help="config preset (default configs/default.yaml)")
     d.add_argument("--run-dir", default="runs/demo", help="session directory to write")
     d.add_argument("--overwrite", action="store_true", help="replace an existing run directory")

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from frontends.cli import progress_bar
+from frontends.datasets import pose_from_matrix
 from frontends.graph_stream import stream_to_backend
 from msn_backend.config import Config, Initialization
 from msn_backend.graph.refine import arrays_to_values, refine
@@ -67,3 +68,126 @@ def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None,
         "backend": served,
         "log": str(backend.log),
     }
+
+
+# -- the whole system on real RGB-D frames -----------------------------------------------------------------
+
+RGBD_DEMO = Path("rgbd") / "open3d_livingroom1_clean_micro"
+GET_RGBD = """no RGB-D sequence at {path}. The full demo runs the tracker, the backend and the neural map on one.
+Public RGB-D sequences it reads (msn-frontend replay DATASET, --format auto):
+  TUM RGB-D     https://cvg.cit.tum.de/data/datasets/rgbd-dataset   (rgb.txt, depth.txt, groundtruth.txt)
+  Redwood/ICL   http://redwood-data.org/indoor/dataset.html          (image/, depth/, *.log trajectory)
+  Replica       https://github.com/facebookresearch/Replica-Dataset  (render to an Open3D-style folder)
+Running the pose-graph demo instead."""
+
+
+def _query(endpoint: str, key: str, payload: bytes | None = None, timeout_s: float = 120.0):
+    import zenoh
+
+    from msn_backend.wire import client_config
+
+    s = zenoh.open(client_config([endpoint]))
+    try:
+        for reply in s.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is None:
+                raise RuntimeError(f"{key}: {reply.err.payload.to_string()}")
+            return reply.ok.payload.to_bytes()
+    finally:
+        s.close()
+    raise RuntimeError(f"no reply on {key} from {endpoint}")
+
+
+def run_rgbd_demo(
+    dataset: Path, run_dir: Path, config_path: str | None, overwrite: bool, map_s: float = 60.0, views: int = 8
+) -> dict:
+    """Backend + mapping node + tracked replay of an RGB-D folder; ATE of the graph against the reference poses,
+    held-out PSNR of the map (frames the tracker did not make keyframes, at their tracked poses), a .rrd."""
+    import time
+
+    from frontends.readers import open_dataset
+    from frontends.replay import ReplayConfig, replay
+    from msn_backend import schema
+    from msn_backend.bench.mapping import psnr_db
+    from msn_backend.evaluation import Alignment, Metric, PoseRelation, evaluate_paths
+    from msn_backend.inspect import build_report, error_history, load_run
+    from msn_backend.viz.rerun_recording import write_rrd
+
+    run_dir = Path(run_dir)
+    if run_dir.exists() and overwrite:
+        shutil.rmtree(run_dir)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    frames = open_dataset(dataset)
+    backend = BackendProcess(run_dir, free_port(), config=Path(config_path) if config_path else None, mapping=True)
+    print(f"starting the backend and the mapping node on {backend.endpoint} (session {run_dir}) ...", file=sys.stderr)
+    with backend:
+        print(f"replaying {dataset} ({len(frames)} frames, tracking) ...", file=sys.stderr)
+        update, bar = progress_bar("frames")
+        with bar:
+            sent = replay(frames, [backend.endpoint], ReplayConfig(), progress=lambda d, t, k: update(d, t))
+        deadline = time.monotonic() + 120.0
+        while True:  # the mapping node has every keyframe once they are all in its submaps
+            state = json.loads(_query(backend.endpoint, "msn/backend/map"))
+            taken = sum(s["keyframes"] for r in state["robots"].values() for s in r["submaps"])
+            if taken >= sent.keyframes or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        print(f"the mapping node trains for {map_s:.0f} s ...", file=sys.stderr)
+        time.sleep(map_s)
+        trained = set(sent.keyframe_frames)
+        candidates = [n for n, i in enumerate(sent.frame_indices) if i not in trained]
+        held_out = candidates[:: max(1, len(candidates) // views)][:views]
+        psnrs = []
+        for i in held_out:
+            f = frames[i]
+            k = f.intrinsics
+            small = schema.Intrinsics(k.fx / 2, k.fy / 2, (k.cx + 0.5) / 2 - 0.5, (k.cy + 0.5) / 2 - 0.5,
+                                      k.width // 2, k.height // 2)  # fmt: skip
+            req = schema.RenderRequest(T_world_cam=pose_from_matrix(sent.T_world_cam[i]), intrinsics=small)
+            reply = schema.decode(_query(backend.endpoint, "msn/backend/render", schema.encode(req)), "RenderReply")
+            rendered = reply.rgb.to_numpy().astype(np.float32) / 255.0
+            import cv2
+
+            target = cv2.resize(f.rgb, (small.width, small.height), interpolation=cv2.INTER_AREA) / 255.0
+            psnrs.append(psnr_db(_torch(rendered), _torch(target.astype(np.float32))))
+        map_state = json.loads(_query(backend.endpoint, "msn/backend/map"))
+        print("stopping (final refinement, submaps to disk) ...", file=sys.stderr)
+        backend.signal(signal.SIGTERM)
+        rc = backend.wait(timeout=600)
+    if rc != 0:
+        raise RuntimeError(f"backend exited with {rc}; its log: {backend.log}")
+    view = load_run(run_dir)
+    robot, stamps, rows = view.trajectory()
+    ref_of = {f.stamp_ns: f.T_world_cam for f in (frames[i] for i in range(len(frames)))}
+    from evo.core.trajectory import PosePath3D
+    from scipy.spatial.transform import Rotation
+
+    T_est = []
+    for r in rows:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rotation.from_quat(r[3:]).as_matrix(), r[:3]
+        T_est.append(T)
+    T_ref = [ref_of[int(s)] for s in stamps]
+    ate = evaluate_paths(
+        Metric.ATE, PosePath3D(poses_se3=T_ref), PosePath3D(poses_se3=T_est), Alignment.SE3, PoseRelation.TRANSLATION
+    )
+    rrd = write_rrd(view, run_dir / "session.rrd", error_history(run_dir), build_report(view))
+    robot_map = next(iter(map_state["robots"].values()), {"submaps": [], "iterations": 0})
+    return {
+        "dataset": str(dataset),
+        "replay": sent.to_json(),
+        "keyframes_in_graph": len(stamps),
+        "ate_rmse_m": ate.stats["rmse"],
+        "submaps": len(robot_map["submaps"]),
+        "map_iterations": robot_map["iterations"],
+        "map_train_s": map_s,
+        "held_out_views": len(psnrs),
+        "psnr_db": float(np.mean(psnrs)) if psnrs else float("nan"),
+        "rrd": str(rrd),
+        "log": str(backend.log),
+    }
+
+
+def _torch(a: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(a))

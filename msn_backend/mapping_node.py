@@ -19,12 +19,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import zenoh
 
 from factors.builders import pose3_from_msg
-from frontends.datasets import decode_depth_png, decode_rgb
+from frontends.datasets import decode_depth_png, decode_rgb, scale_intrinsics
 from msn_backend import schema
 from msn_backend.config import Config
 from msn_backend.schema import Event, EventKind, Keyframe, PoseUpdate, RenderReply, RenderRequest, SubmapAnchors
@@ -84,7 +85,7 @@ class MappingNode:
 
     def _robot(self, robot: str) -> RobotMap:
         if robot not in self.robots:
-            store = SubmapStore(self.run_dir / "mapping" / robot) if self.run_dir is not None else None
+            store = SubmapStore(self.run_dir, robot=robot) if self.run_dir is not None else None
             seed = len(self.robots)
             self.robots[robot] = RobotMap(Mapper(self.cfg.submaps, seed=seed, store=store), [], {})
         return self.robots[robot]
@@ -104,6 +105,12 @@ class MappingNode:
             self.stats["rejected"] += 1
             self._event(EventKind.INPUT_REJECTED, f"keyframe {msg.robot}/{msg.id} not mapped: {exc}", msg.robot)
             return
+        width = self.cfg.submaps.image_width
+        if 0 < width < k.width:  # training samples pixels: past the rendered resolution they only cost memory
+            height = round(k.height * width / k.width)
+            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+            depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+            k = scale_intrinsics(k, width, height)
         cam = Pinhole(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
         kf = MapKeyframe(
             kf_id=msg.id,

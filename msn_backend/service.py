@@ -169,9 +169,17 @@ class GraphNode:
     # -- outputs ------------------------------------------------------------------------------------------
 
     def _put(self, key: str, msg: msgspec.Struct) -> None:
+        """Poses, anchors and events are state a consumer cannot rebuild (the mapping node takes a keyframe when
+        its first pose arrives), so they block rather than drop when a link is congested, as Zenoh's default
+        would; an ack is superseded by the next one, so it may drop."""
         if self._session is not None:
+            cc = zenoh.CongestionControl.DROP if isinstance(msg, Ack) else zenoh.CongestionControl.BLOCK
             self._session.put(
-                key, schema.encode(msg), encoding=zenoh.Encoding(schema.encoding_of(type(msg))), express=True
+                key,
+                schema.encode(msg),
+                encoding=zenoh.Encoding(schema.encoding_of(type(msg))),
+                express=True,
+                congestion_control=cc,
             )
 
     def _publish_event(self, ev: Event) -> None:

@@ -18,11 +18,14 @@ META = "meta.json"
 
 
 class SubmapStore:
-    def __init__(self, root: str | Path):
+    """``<root>/submaps/[<robot>-]<id>/``: one folder per submap, named by robot where there are several."""
+
+    def __init__(self, root: str | Path, robot: str = ""):
         self.root = Path(root) / "submaps"
+        self.robot = robot
 
     def path(self, submap_id: int) -> Path:
-        return self.root / f"{submap_id:06d}"
+        return self.root / (f"{self.robot}-{submap_id:06d}" if self.robot else f"{submap_id:06d}")
 
     def save(self, submap: Submap) -> Path:
         """Write weights and metadata; the files are complete before they are renamed into place."""
@@ -34,7 +37,8 @@ class SubmapStore:
         (target / (FIELD + ".tmp")).replace(target / FIELD)
         meta = {
             "id": submap.id,
-            "anchor_key": submap.anchor_key,
+            "robot": self.robot,
+            "anchor_kf": submap.anchor_key,
             "T_world_submap": submap.T_world_submap.tolist(),
             "keyframes": submap.keyframes,
             "field": dataclasses.asdict(f.cfg),

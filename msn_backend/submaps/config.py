@@ -29,6 +29,9 @@ class MapperConfig:
     anchor_sigma: float = doc(1e-3, "Sigma (rad and m) of the tight factor tying a submap anchor to its keyframe.")
     half_extent_m: float = doc(2.0, "Half size of a submap's bounds, centred this far in front of its anchor camera.")
     # Training and rendering
+    image_width: int = doc(
+        320, "The mapping node resamples keyframes wider than this for training (0 keeps what was sent)."
+    )
     rays: int = doc(1024, "Rays per training step.")
     samples: int = doc(32, "Samples per training ray (and per ray of the fine rendering pass).")
     render_samples: int = doc(32, "Samples of the coarse rendering pass that finds the surface.")

@@ -56,7 +56,11 @@ def _submap_boxes(view: GraphView) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     for meta_path in sorted(root.glob("*/meta.json")):
         meta = json.loads(meta_path.read_text())
         T_world_submap = np.asarray(meta["T_world_submap"], dtype=float).reshape(4, 4)
-        anchor = view.pose_row(int(meta.get("anchor_key", -1)))
+        scheme = getattr(view, "scheme", None)
+        if meta.get("robot") and scheme is not None and meta["robot"] in scheme.robots:
+            anchor = view.pose_row(scheme.submap(meta["robot"], int(meta["id"])))  # the graph's anchor node
+        else:
+            anchor = view.pose_row(int(meta.get("anchor_key", -1)))
         if anchor is not None:  # the graph has moved it since it was frozen: follow the anchor keyframe
             T_world_submap = np.eye(4)
             T_world_submap[:3, :3] = Rotation.from_quat(anchor[3:]).as_matrix()

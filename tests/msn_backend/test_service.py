@@ -102,12 +102,16 @@ def test_bad_input_over_the_wire(backend_process):
     ident = Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
     with BackendClient([backend.endpoint], robot="r1", source="fe", on_event=events.append) as c:
         assert c.wait_backend(10)
-        raw = zenoh.open(client_config([backend.endpoint]))
+        session = zenoh.open(client_config([backend.endpoint]))
+
+        def put(key, payload, encoding):  # must arrive: Zenoh's default put drops under congestion (a busy CI)
+            session.put(key, payload, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+
         enc = zenoh.Encoding(schema.encoding_of("RelativePose"))
         good0 = c.stamp(Keyframe, id=0, T_world_cam=ident)
         c.send(good0)
         c.wait_acked(timeout=20)
-        raw.put("msn/r1/in/odometry", b"\x93\xff\x00garbage", encoding=enc)  # random bytes
+        put("msn/r1/in/odometry", b"\x93\xff\x00garbage", encoding=enc)  # random bytes
         odo = RelativePose(
             source="raw",
             seq=0,
@@ -119,14 +123,14 @@ def test_bad_input_over_the_wire(backend_process):
             T_from_to=ident,
             covariance=COV,
         )
-        raw.put("msn/r1/in/odometry", schema.encode(odo)[:-7], encoding=enc)  # truncated
-        raw.put(
+        put("msn/r1/in/odometry", schema.encode(odo)[:-7], encoding=enc)  # truncated
+        put(
             "msn/r1/in/odometry", schema.encode(odo), encoding=zenoh.Encoding("application/msgpack;msn.RelativePose/7")
         )  # wrong schema version
         nan = msgspec.structs.replace(odo, seq=1, T_from_to=Pose(t=[float("nan"), 0.0, 0.0], q=[0.0, 0, 0, 1.0]))
-        raw.put("msn/r1/in/odometry", schema.encode(nan), encoding=enc)  # invalid value
+        put("msn/r1/in/odometry", schema.encode(nan), encoding=enc)  # invalid value
         unknown = msgspec.structs.replace(odo, seq=2, to_id=99)
-        raw.put("msn/r1/in/odometry", schema.encode(unknown), encoding=enc)  # unknown keyframe id
+        put("msn/r1/in/odometry", schema.encode(unknown), encoding=enc)  # unknown keyframe id
         good1 = c.stamp(Keyframe, id=1, T_world_cam=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0, 0, 1.0]))
         c.send(good1)
         c.send(
@@ -141,11 +145,11 @@ def test_bad_input_over_the_wire(backend_process):
         )
         assert c.wait_acked(timeout=20), (c.acked, [e.message for e in events])
         reuse = msgspec.structs.replace(good1, id=5)  # same (source, seq) as good1, different content
-        raw.put("msn/r1/in/keyframe", schema.encode(reuse), encoding=zenoh.Encoding(schema.encoding_of("Keyframe")))
+        put("msn/r1/in/keyframe", schema.encode(reuse), encoding=zenoh.Encoding(schema.encoding_of("Keyframe")))
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and sum(e.kind is EventKind.INPUT_REJECTED for e in events) < 6:
             time.sleep(0.05)
-        raw.close()
+        session.close()
     reasons = [e.message for e in events if e.kind is EventKind.INPUT_REJECTED]
     assert len(reasons) == 6, reasons
     for needle in ["MessagePack", "major version 7", "finite", "unknown keyframe r1/99", "different message"]:

@@ -195,4 +195,4 @@ def test_free_space_loss_counts_only_samples_in_front_of_the_surface():
     assert loss.item() == pytest.approx((0.5**2 + 0.0) / 2)
     loss.backward()
     assert occupancy.grad[0, 2:].abs().sum() == 0.0
-    assert float(free_space(occupancy, t, torch.tensor([0.0]), band=0.1)) == 0.0  # no depth, no claim
+    assert free_space(occupancy, t, torch.tensor([0.0]), band=0.1).item() == 0.0  # no depth, no claim
