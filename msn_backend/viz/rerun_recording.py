@@ -98,6 +98,50 @@ def _report_markdown(rep: InspectionReport | None) -> str:
     )
 
 
+MAX_THUMBNAILS = 48
+THUMBNAIL_WIDTH = 96
+
+
+def _thumbnails(view: GraphView, max_count: int = MAX_THUMBNAILS, width: int = THUMBNAIL_WIDTH) -> list[tuple]:
+    """Keyframes that came with an image, from the journal (the session keeps no other copy): up to
+    ``max_count``, evenly spaced, as (robot, id, pose row, intrinsics scaled to ``width``, RGB thumbnail)."""
+    if view.run_dir is None:
+        return []
+    import cv2
+
+    from frontends.datasets import decode_rgb
+    from msn_backend import schema
+    from msn_backend.storage.journal import MessageEntry, read_journal
+    from msn_backend.storage.session import SessionDir
+
+    try:
+        entries = read_journal(SessionDir.open(view.run_dir).journal_path).entries
+    except (OSError, ValueError):
+        return []
+    with_images = [e for e in entries if isinstance(e, MessageEntry) and e.message_type == "Keyframe"]
+    picked = []
+    for e in with_images:
+        kf = schema.decode(e.data, "Keyframe")
+        if kf.rgb is None or kf.intrinsics is None or kf.robot not in view.scheme.robots:
+            continue
+        row = view.pose_row(view.scheme.pose(kf.robot, kf.id))
+        if row is not None:
+            picked.append((kf, row))
+    step = max(1, -(-len(picked) // max_count))
+    out = []
+    for kf, row in picked[::step]:
+        try:
+            rgb = decode_rgb(kf.rgb)
+        except ValueError:
+            continue
+        k = kf.intrinsics
+        s = width / k.width
+        height = max(1, round(k.height * s))
+        thumb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        out.append((kf.robot, kf.id, row, (k.fx * s, k.fy * s, (k.cx + 0.5) * s - 0.5, (k.cy + 0.5) * s - 0.5), thumb))
+    return out
+
+
 def write_rrd(
     view: GraphView,
     path: str | Path,
@@ -144,6 +188,13 @@ def write_rrd(
     if len(centres):
         rec.log("world/submaps/bounds", rr.Boxes3D(centers=centres, half_sizes=halves, quaternions=quats,
                                                    labels=labels, colors=[COLOURS["submap"]]), static=True)  # fmt: skip
+    for robot, kf_id, row, (fx, fy, cx, cy), thumb in _thumbnails(view):
+        camera = f"world/cameras/{robot}/{kf_id}"
+        rec.log(camera, rr.Transform3D(translation=row[:3], quaternion=rr.Quaternion(xyzw=row[3:])), static=True)
+        h, w = thumb.shape[:2]
+        rec.log(camera, rr.Pinhole(focal_length=[fx, fy], principal_point=[cx, cy], resolution=[w, h],
+                                   image_plane_distance=0.1), static=True)  # fmt: skip
+        rec.log(f"{camera}/image", rr.Image(thumb), static=True)
     rec.log("report", rr.TextDocument(_report_markdown(report), media_type=rr.MediaType.MARKDOWN), static=True)
     for h in history or []:
         rec.set_time(TIMELINE, sequence=h.commit)

@@ -279,3 +279,26 @@ def test_a_crashed_session_is_read_by_replaying_its_journal(cfg, tmp_path):
     assert out.returncode == 0 and "not recorded" in out.stdout
     tum = cli("export", str(run), "--format", "tum")
     assert [float(line.split()[1]) for line in tum.stdout.splitlines()] == pytest.approx([0.0, 1.0, 2.0], abs=1e-9)
+
+
+def test_rrd_shows_keyframe_thumbnails_from_the_journal(cfg, tmp_path):
+    from msn_backend.backend import Backend
+    from tests.msn_backend.test_backend import image_kf, kf, odo
+
+    run = tmp_path / "imgs"
+    b = Backend.create(cfg, run, workers=False)
+    b.submit(image_kf(0, 0, 0.0))
+    b.submit(image_kf(1, 1, 1.0))
+    b.submit(odo(2, 0, 1))
+    b.submit(kf(3, 2, x=2.0))  # no image: no thumbnail
+    b.submit(odo(4, 1, 2))
+    b.commit()
+    b.close()
+    paths = entity_paths(write_rrd(load_run(run), tmp_path / "imgs.rrd"))
+    cameras = {p for p in paths if p.startswith("/world/cameras/")}
+    assert cameras == {
+        "/world/cameras/r1/0",
+        "/world/cameras/r1/0/image",
+        "/world/cameras/r1/1",
+        "/world/cameras/r1/1/image",
+    }
