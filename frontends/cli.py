@@ -251,6 +251,20 @@ def progress_bar(label: str):
     return update, bar
 
 
+def _dataset_args(p: argparse.ArgumentParser) -> None:
+    """The recording and which of its frames (``frontends.readers.open_dataset``)."""
+    p.add_argument("path", help="dataset folder, bag, or transforms.json")
+    p.add_argument(
+        "--format",
+        default="auto",
+        choices=["auto", "rgbd-folder", "nerf", "tum", "euroc", "kitti", "rosbag"],
+        help="layout (default: detected from the files)",
+    )
+    p.add_argument("--stride", type=int, default=1, help="use every n-th frame (default: 1)")
+    p.add_argument("--start", type=int, default=0, help="first frame (default: 0)")
+    p.add_argument("--end", type=int, help="stop before this frame (default: the last)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msn-frontend", description="Front-ends for msn-backend.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -285,18 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
     s.set_defaults(func=cmd_sim)
     r = sub.add_parser("replay", help="play a recorded sequence into a running backend (tracking or reference poses)")
-    r.add_argument("path", help="dataset folder, bag, or transforms.json")
+    _dataset_args(r)
     r.add_argument("--connect", action="append", help=f"backend endpoint (repeatable; default {DEFAULT_CONNECT})")
-    r.add_argument(
-        "--format",
-        default="auto",
-        choices=["auto", "rgbd-folder", "nerf", "tum", "euroc", "kitti", "rosbag"],
-        help="layout (default: detected from the files)",
-    )
     r.add_argument("--poses", default="track", choices=["track", "reference"], help="tracker or the dataset's poses")
-    r.add_argument("--stride", type=int, default=1, help="use every n-th frame (default: 1)")
-    r.add_argument("--start", type=int, default=0, help="first frame (default: 0)")
-    r.add_argument("--end", type=int, help="stop before this frame (default: the last)")
     r.add_argument("--robot", default="robot", help="robot name (default: robot)")
     r.add_argument("--source", help="front-end id (default: replay-ROBOT)")
     r.add_argument("--descriptor", choices=["vlad", "salad"], help="send a place-recognition descriptor per keyframe")
@@ -304,16 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=float, default=0.0, help="frames per second (default: as fast as tracking goes)")
     r.set_defaults(func=cmd_replay)
     d = sub.add_parser("dataset", help="open a recording (TUM, EuRoC, KITTI, ROS bag, Open3D, NeRF) and summarise it")
-    d.add_argument("path", help="dataset folder, bag, or transforms.json")
-    d.add_argument(
-        "--format",
-        default="auto",
-        choices=["auto", "rgbd-folder", "nerf", "tum", "euroc", "kitti", "rosbag"],
-        help="layout (default: detected from the files)",
-    )
-    d.add_argument("--stride", type=int, default=1, help="use every n-th frame (default: 1)")
-    d.add_argument("--start", type=int, default=0, help="first frame (default: 0)")
-    d.add_argument("--end", type=int, help="stop before this frame (default: the last)")
+    _dataset_args(d)
     d.add_argument("--descriptor", choices=["vlad", "salad"], help="also time one global descriptor")
     d.add_argument("--weights", help="checkpoint for --descriptor salad (dino_salad.ckpt); never downloaded")
     d.set_defaults(func=cmd_dataset)

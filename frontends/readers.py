@@ -40,6 +40,7 @@ from frontends.datasets import (
     _FrameSequence,
     rotation_from_quaternion,
 )
+from frontends.datasets import _read_depth as read_depth_png
 from msn_backend.schema import Intrinsics
 
 TUM_MAX_DT_S = 0.02
@@ -220,12 +221,10 @@ def _read_image(path: Path) -> np.ndarray:
 
 
 def _read_depth(path: Path, scale: float) -> np.ndarray:
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise DatasetError(f"{path}: cannot read depth image (missing or not an image)")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise DatasetError(f"{path}: depth must be single-channel 16-bit, got {raw.dtype} with shape {raw.shape}")
-    return raw.astype(np.float32) / np.float32(scale)
+    try:
+        return read_depth_png(path, scale)
+    except (OSError, ValueError) as exc:  # the message names the file already
+        raise DatasetError(str(exc)) from exc
 
 
 def _check_size(path: Path, img: np.ndarray, k: Intrinsics, what: str = "intrinsics") -> None:

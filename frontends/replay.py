@@ -18,6 +18,7 @@ import numpy as np
 
 from frontends.client import BackendClient
 from frontends.datasets import Frame, keyframe_from_frame, pose_from_matrix
+from frontends.stereo import with_stereo_depth
 from frontends.tracking import Tracker, TrackerConfig
 from msn_backend.schema import PoseUpdate, RelativeKind, RelativePose
 
@@ -85,9 +86,9 @@ def _rotation_deg(T: np.ndarray) -> float:
 class Replayer:
     """Turns frames into keyframes and relative poses (no transport: :func:`replay` sends them)."""
 
-    def __init__(self, cfg: ReplayConfig, first: Frame):
+    def __init__(self, cfg: ReplayConfig):
         self.cfg = cfg
-        self.tracker = Tracker(first.intrinsics, cfg.tracker) if cfg.poses is PoseSource.TRACK else None
+        self.tracker: Tracker | None = None  # made on the first frame (a stereo pair's is the rectified camera)
         self._last_kf: tuple[int, np.ndarray] | None = None  # reference mode: (keyframe id, T_world_cam)
         self.extractor = None
         if cfg.descriptor:
@@ -99,9 +100,13 @@ class Replayer:
     def step(self, frame: Frame, seq: Callable[[], int]) -> tuple[list, np.ndarray]:
         """Messages for one frame (a keyframe and its relative poses, or nothing) and the frame's pose."""
         c = self.cfg
-        if self.tracker is not None:
+        if c.poses is PoseSource.TRACK:
+            if frame.depth_m is None and frame.right is not None:
+                frame = with_stereo_depth(frame)  # StereoSGBM (after rectification where the pair needs it)
             if frame.depth_m is None:
                 raise ValueError(f"frame {frame.index}: the RGB-D tracker needs depth (use --poses reference)")
+            if self.tracker is None:
+                self.tracker = Tracker(frame.intrinsics, c.tracker)
             first = not self.tracker.window
             res = self.tracker.track(
                 frame.rgb, frame.depth_m, frame.index, frame.stamp_ns, frame.T_world_cam if first else None
@@ -163,7 +168,7 @@ def replay(
     summary = ReplaySummary()
     if len(frames) == 0:
         raise ValueError("no frames to replay")
-    replayer = Replayer(cfg, frames[0])
+    replayer = Replayer(cfg)
     updates: list[PoseUpdate] = []
     with BackendClient(connect, robot=cfg.robot, source=cfg.source, on_pose_update=updates.append) as client:
         if not client.wait_backend(10.0):

@@ -36,6 +36,7 @@ import gtsam
 import numpy as np
 
 from factors.builders import msg_from_pose3, pose3_from_array
+from frontends.flow import FlowMethod, RaftFlow, dis_flow
 from msn_backend.schema import Intrinsics, PoseUpdate, RelativeKind, RelativePose
 
 
@@ -67,6 +68,10 @@ class TrackerConfig:
     """Keyframes in the local window (``N_local``)."""
     mode: WindowMode = WindowMode.LOCAL_WINDOW
     """Local window or plain frame-to-keyframe chaining."""
+    flow: FlowMethod = FlowMethod.DIS
+    """Dense flow: OpenCV DIS (no weights) or RAFT from ``flow_weights`` (a local TorchScript file)."""
+    flow_weights: str | None = None
+    """RAFT's TorchScript weights; required for ``flow = raft``, never downloaded."""
     flow_preset: FlowPreset = FlowPreset.ULTRAFAST
     """DIS preset (patch size, iterations); the finest scale and refinement below override it."""
     flow_scale: float = 0.5
@@ -294,10 +299,14 @@ class Tracker:
         self.small_size = (max(8, round(intrinsics.width * s)), max(8, round(intrinsics.height * s)))
         self._sx = self.small_size[0] / intrinsics.width
         self._sy = self.small_size[1] / intrinsics.height
-        self._dis_track = self._make_dis(self.cfg.track_finest_scale)
-        self._dis_edge = self._make_dis(self.cfg.edge_finest_scale)
-        self._dis_edge.setPatchStride(self.cfg.edge_patch_stride)
-        self._dis_edge.setGradientDescentIterations(self.cfg.edge_gd_iterations)
+        c = self.cfg
+        if c.flow is FlowMethod.RAFT:
+            self._flow_track = self._flow_edge = RaftFlow(c.flow_weights)
+        else:
+            self._flow_track = dis_flow(c.flow_preset.value, c.track_finest_scale, c.variational_iterations)
+            self._flow_edge = dis_flow(c.flow_preset.value, c.edge_finest_scale, c.variational_iterations)
+            self._flow_edge.setPatchStride(c.edge_patch_stride)
+            self._flow_edge.setGradientDescentIterations(c.edge_gd_iterations)
         self._rng = np.random.default_rng(0)
         self._pixel_grid: tuple[np.ndarray, np.ndarray] | None = None
         self.window: deque[_Keyframe] = deque()
@@ -328,7 +337,7 @@ class Tracker:
             self.frames.append((frame_index, kf.id, np.eye(4)))
             return TrackResult(frame_index, kf.id, True, np.eye(4), T0.copy(), 0.0, 0)
         kf = self.window[-1]
-        flow = self._dis_track.calc(kf.gray, gray, None)
+        flow = self._flow_track.calc(kf.gray, gray, None)
         mean_flow = self._mean_flow_px(flow)
         meas = self._measure(kf, flow, depth_m, self._T_kf_cam_prev)
         if meas is None:  # lost: keep the last relative pose and re-anchor on this frame
@@ -380,12 +389,6 @@ class Tracker:
         return self._next_id
 
     # -- internals -------------------------------------------------------------------------------------
-
-    def _make_dis(self, finest_scale: int) -> cv2.DISOpticalFlow:
-        dis = cv2.DISOpticalFlow_create(self.cfg.flow_preset.value)
-        dis.setFinestScale(finest_scale)
-        dis.setVariationalRefinementIterations(self.cfg.variational_iterations)
-        return dis
 
     def _gray(self, rgb: np.ndarray) -> np.ndarray:
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
@@ -571,7 +574,7 @@ class Tracker:
         """``T_old_new`` from keyframe-pair flow, warm-started by the current window estimate."""
         T_old_new = _inv(old.T_world_kf) @ new.T_world_kf
         if not self.cfg.warm_start:
-            return self._measure(old, self._dis_edge.calc(old.gray, new.gray, None), new.depth_m, T_old_new)
+            return self._measure(old, self._flow_edge.calc(old.gray, new.gray, None), new.depth_m, T_old_new)
         # flow to the new image warped by the rigid flow, then the rigid flow added back
         rigid = self._rigid_flow_field(old, _inv(T_old_new))
         w, h = self.small_size
@@ -581,7 +584,7 @@ class Tracker:
         warped = cv2.remap(
             new.gray, xs + rigid[..., 0], ys + rigid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
-        flow = rigid + self._dis_edge.calc(old.gray, warped, None)
+        flow = rigid + self._flow_edge.calc(old.gray, warped, None)
         return self._measure(old, flow, new.depth_m, T_old_new)
 
     def _solve(self) -> tuple[gtsam.Values, gtsam.Marginals, dict[int, int]]:

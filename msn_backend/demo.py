@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from factors.builders import pose3_from_array
 from frontends.cli import progress_bar
 from frontends.datasets import pose_from_matrix
 from frontends.graph_stream import stream_to_backend
@@ -38,11 +39,24 @@ def batch_optimum(run_dir: Path, cfg: Config) -> tuple[float, str]:
     return out.final_error, out.initialization
 
 
-def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None, overwrite: bool) -> dict:
+def _fresh(run_dir: Path, overwrite: bool) -> Path:
     run_dir = Path(run_dir)
     if run_dir.exists() and overwrite:
         shutil.rmtree(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def _stop(backend: BackendProcess) -> None:
+    """SIGTERM and wait: the backend drains, refines, snapshots (and the mapping node saves its submaps)."""
+    backend.signal(signal.SIGTERM)
+    rc = backend.wait(timeout=600)
+    if rc != 0:
+        raise RuntimeError(f"backend exited with {rc}; its log: {backend.log}")
+
+
+def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None, overwrite: bool) -> dict:
+    run_dir = _fresh(run_dir, overwrite)
     backend = BackendProcess(run_dir, free_port(), config=Path(config_path) if config_path else None)
     print(f"starting the backend on {backend.endpoint} (session {run_dir}) ...", file=sys.stderr)
     with backend:
@@ -51,10 +65,7 @@ def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None,
         with bar:
             sent = stream_to_backend(dataset, [backend.endpoint], progress=update)
         print("stopping the backend (final refinement, snapshot) ...", file=sys.stderr)
-        backend.signal(signal.SIGTERM)
-        rc = backend.wait(timeout=600)
-    if rc != 0:
-        raise RuntimeError(f"backend exited with {rc}; its log: {backend.log}")
+        _stop(backend)
     report = summarize(run_dir)
     best, init = batch_optimum(run_dir, cfg)
     stopped = [ln for ln in backend.output().splitlines() if ln.startswith("msn-backend stopped: ")]
@@ -104,6 +115,10 @@ def run_rgbd_demo(
     held-out PSNR of the map (frames the tracker did not make keyframes, at their tracked poses), a .rrd."""
     import time
 
+    import cv2
+    import torch
+    from evo.core.trajectory import PosePath3D
+
     from frontends.readers import open_dataset
     from frontends.replay import ReplayConfig, replay
     from msn_backend import schema
@@ -112,10 +127,7 @@ def run_rgbd_demo(
     from msn_backend.inspect import build_report, error_history, load_run
     from msn_backend.viz.rerun_recording import write_rrd
 
-    run_dir = Path(run_dir)
-    if run_dir.exists() and overwrite:
-        shutil.rmtree(run_dir)
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    run_dir = _fresh(run_dir, overwrite)
     frames = open_dataset(dataset)
     backend = BackendProcess(run_dir, free_port(), config=Path(config_path) if config_path else None, mapping=True)
     print(f"starting the backend and the mapping node on {backend.endpoint} (session {run_dir}) ...", file=sys.stderr)
@@ -145,27 +157,15 @@ def run_rgbd_demo(
             req = schema.RenderRequest(T_world_cam=pose_from_matrix(sent.T_world_cam[i]), intrinsics=small)
             reply = schema.decode(_query(backend.endpoint, "msn/backend/render", schema.encode(req)), "RenderReply")
             rendered = reply.rgb.to_numpy().astype(np.float32) / 255.0
-            import cv2
-
             target = cv2.resize(f.rgb, (small.width, small.height), interpolation=cv2.INTER_AREA) / 255.0
-            psnrs.append(psnr_db(_torch(rendered), _torch(target.astype(np.float32))))
+            psnrs.append(psnr_db(torch.from_numpy(rendered), torch.from_numpy(target.astype(np.float32))))
         map_state = json.loads(_query(backend.endpoint, "msn/backend/map"))
         print("stopping (final refinement, submaps to disk) ...", file=sys.stderr)
-        backend.signal(signal.SIGTERM)
-        rc = backend.wait(timeout=600)
-    if rc != 0:
-        raise RuntimeError(f"backend exited with {rc}; its log: {backend.log}")
+        _stop(backend)
     view = load_run(run_dir)
-    robot, stamps, rows = view.trajectory()
-    ref_of = {f.stamp_ns: f.T_world_cam for f in (frames[i] for i in range(len(frames)))}
-    from evo.core.trajectory import PosePath3D
-    from scipy.spatial.transform import Rotation
-
-    T_est = []
-    for r in rows:
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = Rotation.from_quat(r[3:]).as_matrix(), r[:3]
-        T_est.append(T)
+    _, stamps, rows = view.trajectory()
+    ref_of = {f.stamp_ns: f.T_world_cam for f in frames}
+    T_est = [pose3_from_array(r).matrix() for r in rows]
     T_ref = [ref_of[int(s)] for s in stamps]
     ate = evaluate_paths(
         Metric.ATE, PosePath3D(poses_se3=T_ref), PosePath3D(poses_se3=T_est), Alignment.SE3, PoseRelation.TRANSLATION
@@ -185,9 +185,3 @@ def run_rgbd_demo(
         "rrd": str(rrd),
         "log": str(backend.log),
     }
-
-
-def _torch(a: np.ndarray):
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(a))

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from msn_backend.bench import pgo
-from tests.conftest import data_file
+from tests.conftest import DATA, data_file
 
 
 def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -87,3 +87,17 @@ def test_bench_transport_json(tmp_path):
     ]:
         assert key in result and result[key] > 0, key
     assert result["benchmark"] == "transport" and result["e2e_samples"] == 9
+
+
+def test_rgbd_demo_runs_the_whole_system(tmp_path):
+    """``make demo`` on the living-room frames: backend + mapping node + tracked replay, ATE, PSNR, a .rrd."""
+    if not (DATA / "rgbd" / "open3d_livingroom1_clean_micro").is_dir():
+        pytest.skip("the living-room RGB-D frames are not in ../shared/data")
+    run = tmp_path / "demo"
+    out = cli("demo", "--run-dir", str(run), "--map-s", "1")
+    assert "211 frames tracked" in out.stdout and "all acknowledged: True" in out.stdout
+    ate_cm = float(out.stdout.split("ATE")[1].split()[0])
+    assert ate_cm < 3.0  # the tracker alone reaches about 1 cm on these frames
+    psnr = float(out.stdout.split("PSNR")[1].split()[0])
+    assert psnr > 10.0  # a map that renders the room at all, after a short training
+    assert (run / "session.rrd").is_file() and list((run / "submaps").glob("*/field.safetensors"))

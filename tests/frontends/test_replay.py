@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -49,3 +50,15 @@ def test_replay_says_what_is_missing(backend_process):
     frames = open_dataset(nerf, end=3, missing=MissingImage.SKIP)  # RGB only: the RGB-D tracker cannot run on it
     with pytest.raises(ValueError, match="needs depth"):
         replay(frames, [backend.endpoint], ReplayConfig(poses=PoseSource.TRACK))
+
+
+def test_stereo_frames_are_tracked_on_their_rectified_left_camera():
+    from frontends.replay import Replayer
+    from tests.frontends.test_stereo import pair
+
+    frame = pair(2.0)  # no depth, an unrectified right image
+    counter = iter(range(100))
+    msgs, T = Replayer(ReplayConfig()).step(frame, lambda: next(counter))
+    (kf,) = msgs  # the first frame is keyframe 0
+    assert kf.depth is not None and kf.intrinsics != frame.intrinsics  # stereo depth, rectified camera
+    assert not np.allclose(T[:3, :3], np.eye(3), atol=1e-3)  # the rectified camera's pose, not the raw one
