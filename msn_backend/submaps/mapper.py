@@ -9,6 +9,8 @@ and, beyond the memory budget, offloaded.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -47,6 +49,25 @@ class SubmapStore(Protocol):
 
     def save(self, submap: Submap) -> object: ...
     def load_field(self, submap_id: int, device: str = "cpu") -> TriPlaneField: ...
+
+
+@functools.cache
+def _malloc_trim():
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to trim
+        return None
+
+
+def return_freed_memory() -> None:
+    """Give freed heap memory back to the OS.
+
+    glibc raises its mmap threshold after the first multi-megabyte free, so later fields come from the heap and
+    stay in the process when freed: resident memory grew by 0.55 MB per offloaded 3 MB field without this, by
+    0.016 MB with it (bench mapping's long run)."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 def resolve_device(name: str) -> str:
@@ -264,11 +285,15 @@ class Mapper:
         if s.id in self._recent:
             self._recent.remove(s.id)
         self._recent.append(s.id)
+        offloaded = False
         while self.store is not None and len(self._recent) > 1 and self.resident_frozen_mb() > self.cfg.max_resident_mb:
             old = self.submap(self._recent.pop(0))
             self.store.save(old)
             old.field = None
             old.state = SubmapState.OFFLOADED
+            offloaded = True
+        if offloaded:
+            return_freed_memory()
 
     def resident(self, submap_id: int) -> Submap:
         """The submap with its field in memory (reloaded from the store if it was offloaded)."""
