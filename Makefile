@@ -30,6 +30,10 @@ bench: venv
 	@for s in 00 05; do \
 		$(BIN)/msn-backend bench loops $(DATA)/trajectories/kitti_odometry_gt/$$s.txt --outliers 0.5 --json | tail -n 1; \
 	done
+	@for s in 1 3; do \
+		$(BIN)/msn-backend bench tracking $(DATA)/rgbd/open3d_livingroom1_clean_micro --stride $$s --json | tail -n 1; \
+	done
+	@$(BIN)/msn-backend bench mapping $(DATA)/rgbd/open3d_livingroom1_clean_micro --budget-s 600 --json | tail -n 1
 
 lint: venv
 	$(BIN)/ruff check .
