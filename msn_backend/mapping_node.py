@@ -41,6 +41,7 @@ CHANNEL = 10_000
 IDLE_S = 0.005
 PARENT_CHECK_S = 1.0
 MAX_POSED = 10_000
+MAX_WAITING_IMAGES = 256
 
 
 def matrix_from_row(row: np.ndarray) -> torch.Tensor:
@@ -124,6 +125,8 @@ class MappingNode:
             self._take(msg.robot, kf, T)
         else:
             self.images[(msg.robot, msg.id)] = kf
+            while len(self.images) > MAX_WAITING_IMAGES:  # keyframes the graph never took (it rejected them)
+                self.images.pop(next(iter(self.images)))
 
     def on_anchors(self, msg: SubmapAnchors) -> None:
         rm = self._robot(msg.robot)
