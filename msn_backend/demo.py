@@ -97,6 +97,7 @@ def _query(endpoint: str, key: str, payload: bytes | None = None, timeout_s: flo
 
     from msn_backend.wire import client_config
 
+    # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
     s = zenoh.open(client_config([endpoint]))
     try:
         for reply in s.get(key, payload=payload, timeout=timeout_s):

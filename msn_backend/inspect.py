@@ -151,6 +151,7 @@ def load_live(endpoint: str, prefix: str = "msn", timeout_s: float = 10.0) -> Gr
 
     keys = Keys(prefix)
     try:
+        # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
         session = zenoh.open(client_config([endpoint]))
     except zenoh.ZError as exc:
         raise RuntimeError(f"cannot reach a backend at {endpoint}: {exc}") from None

@@ -328,6 +328,7 @@ class MappingNode:
 
 
 def run_mapping_node(cfg: Config, connect: list[str], run_dir: str | Path | None, parent_pid: int | None) -> int:
+    # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
     session = zenoh.open(client_config(connect))
     node = MappingNode(cfg, session, Path(run_dir) if run_dir else None, parent_pid)
     signal.signal(signal.SIGINT, lambda *_: node.stop.set())

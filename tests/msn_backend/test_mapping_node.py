@@ -38,6 +38,7 @@ SMALL_MAPS = {
 
 
 def get(endpoint: str, key: str, payload: bytes | None = None):
+    # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
     s = zenoh.open(client_config([endpoint]))
     try:
         replies = list(s.get(key, payload=payload, timeout=60.0))
