@@ -29,6 +29,8 @@ class AllocationReason(enum.StrEnum):
     FIRST = "first"
     DISTANCE = "distance"
     VISIBILITY = "visibility"
+    GRAPH = "graph"
+    """The graph node decided it (the mapping node follows its anchors and does not know which trigger fired)."""
 
 
 def visible_share(cam: Camera, T_world_cam: np.ndarray, T_world_keyframes: np.ndarray, look_at_m: float, far: float):

@@ -64,7 +64,7 @@ def return_freed_memory() -> None:
 
     glibc raises its mmap threshold after the first multi-megabyte free, so later fields come from the heap and
     stay in the process when freed: resident memory grew by 0.55 MB per offloaded 3 MB field without this, by
-    0.016 MB with it (bench mapping's long run)."""
+    0.009 MB with it (bench mapping's long run)."""
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
@@ -113,9 +113,7 @@ class Mapper:
             decision = self.allocator.add(kf.kf_id, kf.cam, kf.T_world_cam.numpy())
             submap_id, reason = decision.submap_id, decision.reason
         else:
-            reason = AllocationReason.FIRST if not self.submaps else AllocationReason.DISTANCE
-            if any(s.id == submap_id for s in self.submaps):
-                reason = None
+            reason = None if any(s.id == submap_id for s in self.submaps) else AllocationReason.GRAPH
         if reason is not None:
             self._open(submap_id, kf)
         s = self.submap(submap_id)

@@ -47,9 +47,9 @@ def test_a_new_submap_opens_past_delta_dist_and_the_old_one_freezes():
 
 def test_the_graph_nodes_allocation_is_followed():
     mapper = Mapper(SMALL)
-    assert mapper.add_keyframe(keyframe(0, pose()), submap_id=0) is AllocationReason.FIRST
+    assert mapper.add_keyframe(keyframe(0, pose()), submap_id=0) is AllocationReason.GRAPH
     assert mapper.add_keyframe(keyframe(1, pose(0.0, (5.0, 0.0, 0.0))), submap_id=0) is None  # not its own call
-    assert mapper.add_keyframe(keyframe(2, pose(0.0, (0.1, 0.0, 0.0))), submap_id=1) is not None
+    assert mapper.add_keyframe(keyframe(2, pose(0.0, (0.1, 0.0, 0.0))), submap_id=1) is AllocationReason.GRAPH
     assert [s.keyframes for s in mapper.submaps] == [[0, 1], [2]]
     assert [s.anchor_key for s in mapper.submaps] == [0, 2]
 
