@@ -303,6 +303,8 @@ def serve(
         parse_destination(rerun)  # a bad destination fails before anything opens
     # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
     # The session opens first, so a busy port leaves no half-made run directory behind.
+    # Where the mapping node will connect, checked before anything opens (an ephemeral port cannot be reached).
+    endpoint = mapping_endpoint(listen or cfg.zenoh.listen, cfg.zenoh.connect) if mapping else None
     zc = zenoh_config(cfg.zenoh, listen=listen, config_file=zenoh_file)
     try:
         session = zenoh.open(zc)
@@ -323,8 +325,7 @@ def serve(
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
     mapper = None
-    if mapping and backend.session is not None:
-        endpoint = mapping_endpoint(listen or cfg.zenoh.listen, cfg.zenoh.connect)
+    if endpoint is not None and backend.session is not None:
         mapper = MappingProcess(backend.session.path, endpoint)
     try:
         return node.run()
