@@ -12,12 +12,13 @@ import numpy as np
 
 from factors.builders import pose3_from_array
 from frontends.cli import progress_bar
-from frontends.datasets import pose_from_matrix
+from frontends.datasets import downscaled, pose_from_matrix
 from frontends.graph_stream import stream_to_backend
 from msn_backend.config import Config, Initialization
 from msn_backend.graph.refine import arrays_to_values, refine
 from msn_backend.inspect import load_session_graph, summarize
 from msn_backend.launch import BackendProcess, free_port
+from msn_backend.wire import query
 
 
 def demo_dataset(data_dir: Path) -> Path:
@@ -83,6 +84,8 @@ def run_demo(dataset: Path, run_dir: Path, cfg: Config, config_path: str | None,
 
 # -- the whole system on real RGB-D frames -----------------------------------------------------------------
 
+QUERY_S = 120.0
+"""Render queries wait for the mapping node's current training step and a full-image render."""
 RGBD_DEMO = Path("rgbd") / "open3d_livingroom1_clean_micro"
 GET_RGBD = """no RGB-D sequence at {path}. The full demo runs the tracker, the backend and the neural map on one.
 Public RGB-D sequences it reads (msn-frontend replay DATASET, --format auto):
@@ -92,23 +95,6 @@ Public RGB-D sequences it reads (msn-frontend replay DATASET, --format auto):
 Running the pose-graph demo instead."""
 
 
-def _query(endpoint: str, key: str, payload: bytes | None = None, timeout_s: float = 120.0):
-    import zenoh
-
-    from msn_backend.wire import client_config
-
-    # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
-    s = zenoh.open(client_config([endpoint]))
-    try:
-        for reply in s.get(key, payload=payload, timeout=timeout_s):
-            if reply.ok is None:
-                raise RuntimeError(f"{key}: {reply.err.payload.to_string()}")
-            return reply.ok.payload.to_bytes()
-    finally:
-        s.close()
-    raise RuntimeError(f"no reply on {key} from {endpoint}")
-
-
 def run_rgbd_demo(
     dataset: Path, run_dir: Path, config_path: str | None, overwrite: bool, map_s: float = 60.0, views: int = 8
 ) -> dict:
@@ -116,7 +102,6 @@ def run_rgbd_demo(
     held-out PSNR of the map (frames the tracker did not make keyframes, at their tracked poses), a .rrd."""
     import time
 
-    import cv2
     import torch
     from evo.core.trajectory import PosePath3D
 
@@ -139,7 +124,7 @@ def run_rgbd_demo(
             sent = replay(frames, [backend.endpoint], ReplayConfig(), progress=lambda d, t, k: update(d, t))
         deadline = time.monotonic() + 120.0
         while True:  # the mapping node has every keyframe once they are all in its submaps
-            state = json.loads(_query(backend.endpoint, "msn/backend/map"))
+            state = json.loads(query(backend.endpoint, "msn/backend/map", timeout_s=QUERY_S))
             taken = sum(s["keyframes"] for r in state["robots"].values() for s in r["submaps"])
             if taken >= sent.keyframes or time.monotonic() > deadline:
                 break
@@ -151,16 +136,15 @@ def run_rgbd_demo(
         held_out = candidates[:: max(1, len(candidates) // views)][:views]
         psnrs = []
         for i in held_out:
-            f = frames[i]
-            k = f.intrinsics
-            small = schema.Intrinsics(k.fx / 2, k.fy / 2, (k.cx + 0.5) / 2 - 0.5, (k.cy + 0.5) / 2 - 0.5,
-                                      k.width // 2, k.height // 2)  # fmt: skip
-            req = schema.RenderRequest(T_world_cam=pose_from_matrix(sent.T_world_cam[i]), intrinsics=small)
-            reply = schema.decode(_query(backend.endpoint, "msn/backend/render", schema.encode(req)), "RenderReply")
-            rendered = reply.rgb.to_numpy().astype(np.float32) / 255.0
-            target = cv2.resize(f.rgb, (small.width, small.height), interpolation=cv2.INTER_AREA) / 255.0
-            psnrs.append(psnr_db(torch.from_numpy(rendered), torch.from_numpy(target.astype(np.float32))))
-        map_state = json.loads(_query(backend.endpoint, "msn/backend/map"))
+            k = frames[i].intrinsics
+            small = downscaled(frames[i], k.width // 2, k.height // 2)
+            req = schema.RenderRequest(T_world_cam=pose_from_matrix(sent.T_world_cam[i]), intrinsics=small.intrinsics)
+            reply = schema.decode(
+                query(backend.endpoint, "msn/backend/render", schema.encode(req), QUERY_S), "RenderReply"
+            )
+            rendered = torch.from_numpy(reply.rgb.to_numpy().astype(np.float32) / 255.0)
+            psnrs.append(psnr_db(rendered, torch.from_numpy(small.rgb.astype(np.float32) / 255.0)))
+        map_state = json.loads(query(backend.endpoint, "msn/backend/map", timeout_s=QUERY_S))
         print("stopping (final refinement, submaps to disk) ...", file=sys.stderr)
         _stop(backend)
     view = load_run(run_dir)

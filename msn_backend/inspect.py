@@ -147,7 +147,7 @@ def load_live(endpoint: str, prefix: str = "msn", timeout_s: float = 10.0) -> Gr
     """The graph of a running backend, through its ``<prefix>/backend/graph`` and ``state`` queryables."""
     import zenoh
 
-    from msn_backend.wire import Keys, client_config
+    from msn_backend.wire import Keys, client_config, get_one
 
     keys = Keys(prefix)
     try:
@@ -156,8 +156,8 @@ def load_live(endpoint: str, prefix: str = "msn", timeout_s: float = 10.0) -> Gr
     except zenoh.ZError as exc:
         raise RuntimeError(f"cannot reach a backend at {endpoint}: {exc}") from None
     try:
-        snap = _query_one(session, keys.graph, timeout_s, lambda b: msgspec.msgpack.decode(b, type=Snapshot))
-        state = _query_one(session, keys.state, timeout_s, json.loads)
+        snap = msgspec.msgpack.decode(get_one(session, keys.graph, timeout_s=timeout_s), type=Snapshot)
+        state = json.loads(get_one(session, keys.state, timeout_s=timeout_s))
     finally:
         session.close()
     refinements = None
@@ -165,14 +165,6 @@ def load_live(endpoint: str, prefix: str = "msn", timeout_s: float = 10.0) -> Gr
     if run_dir is not None and (run_dir / "journal.msnj").is_file():  # same machine: the history is readable
         refinements = _refinements(read_journal(run_dir / "journal.msnj"))
     return GraphView(snap, GraphSource.LIVE, endpoint, {}, state, refinements, run_dir)
-
-
-def _query_one(session, key: str, timeout_s: float, decode):
-    for reply in session.get(key, timeout=timeout_s):
-        if reply.ok is None:
-            raise RuntimeError(f"{key}: the backend replied with an error: {reply.err.payload.to_string()}")
-        return decode(reply.ok.payload.to_bytes())
-    raise RuntimeError(f"{key}: no reply within {timeout_s:g} s (is a backend running there?)")
 
 
 # -- residuals ------------------------------------------------------------------------------------------

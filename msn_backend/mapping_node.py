@@ -24,8 +24,8 @@ import numpy as np
 import torch
 import zenoh
 
-from factors.builders import pose3_from_msg
-from frontends.datasets import decode_depth_png, decode_rgb, scale_intrinsics
+from factors.builders import pose3_from_array
+from frontends.datasets import decode_depth_png, decode_rgb, matrix_from_pose, scale_intrinsics
 from msn_backend import schema
 from msn_backend.config import Config
 from msn_backend.schema import Event, EventKind, Keyframe, PoseUpdate, RenderReply, RenderRequest, SubmapAnchors
@@ -44,14 +44,14 @@ MAX_POSED = 10_000
 MAX_WAITING_IMAGES = 256
 
 
-def matrix_from_row(row: np.ndarray) -> torch.Tensor:
-    """[x y z qx qy qz qw] -> 4x4 float64."""
-    T = pose3_from_msg(schema.Pose(t=row[:3].tolist(), q=row[3:].tolist())).matrix()
-    return torch.from_numpy(np.ascontiguousarray(T))
+def tensor_from_pose(pose: schema.Pose) -> torch.Tensor:
+    """4x4 float64, as the mapper keeps poses."""
+    return torch.from_numpy(matrix_from_pose(pose))
 
 
-def matrix_from_pose(pose: schema.Pose) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(pose3_from_msg(pose).matrix()))
+def tensor_from_row(row: np.ndarray) -> torch.Tensor:
+    """[x y z qx qy qz qw] (a PoseUpdate row) -> 4x4 float64."""
+    return torch.from_numpy(np.ascontiguousarray(pose3_from_array(row).matrix()))
 
 
 @dataclass
@@ -117,7 +117,7 @@ class MappingNode:
             kf_id=msg.id,
             rgb=torch.from_numpy(rgb).float() / 255.0,
             depth=torch.from_numpy(depth),
-            T_world_cam=matrix_from_pose(msg.T_world_cam),
+            T_world_cam=tensor_from_pose(msg.T_world_cam),
             cam=cam,
         )
         T = self.posed.pop((msg.robot, msg.id), None)
@@ -132,7 +132,7 @@ class MappingNode:
         rm = self._robot(msg.robot)
         moved = {}
         for i, sid in enumerate(msg.submap_ids):
-            T = matrix_from_pose(msg.T_world_submap[i])
+            T = tensor_from_pose(msg.T_world_submap[i])
             rm.T_world_submap[sid] = T
             moved[sid] = T
             if msg.anchor_ids and (msg.anchor_ids[i], sid) not in rm.anchors:
@@ -144,7 +144,7 @@ class MappingNode:
         rows = msg.poses.to_numpy()
         known = {}
         for kf_id, row in zip(msg.ids, rows, strict=True):
-            T = matrix_from_row(row)
+            T = tensor_from_row(row)
             kf = self.images.pop((msg.robot, kf_id), None)
             if kf is not None:
                 self._take(msg.robot, kf, T)
@@ -188,7 +188,7 @@ class MappingNode:
         mapper = self.robots[robot].mapper
         k = req.intrinsics
         cam = Pinhole(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
-        T = matrix_from_pose(req.T_world_cam)
+        T = tensor_from_pose(req.T_world_cam)
         submap = mapper.submap_for(T)
         rgb, depth = mapper.render(T, cam)
         self.stats["renders"] += 1

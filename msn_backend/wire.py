@@ -119,3 +119,21 @@ def zenoh_config(
 def client_config(connect: list[str]) -> zenoh.Config:
     """A client session that connects to the given routers and never scouts."""
     return zenoh_config(ZenohConfig(mode="client", listen=[], connect=list(connect)))
+
+
+def get_one(session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 10.0) -> bytes:
+    """The first reply of a queryable; an error reply or none at all is a RuntimeError naming the key."""
+    for reply in session.get(key, payload=payload, timeout=timeout_s):
+        if reply.ok is None:
+            raise RuntimeError(f"{key}: the backend replied with an error: {reply.err.payload.to_string()}")
+        return reply.ok.payload.to_bytes()
+    raise RuntimeError(f"{key}: no reply within {timeout_s:g} s (is a backend running there?)")
+
+
+def query(endpoint: str, key: str, payload: bytes | None = None, timeout_s: float = 10.0) -> bytes:
+    """:func:`get_one` on a client session of its own (loopback client config, scouting off)."""
+    session = zenoh.open(client_config([endpoint]))
+    try:
+        return get_one(session, key, payload, timeout_s)
+    finally:
+        session.close()

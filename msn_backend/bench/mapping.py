@@ -29,6 +29,7 @@ from kornia.metrics import ssim as kornia_ssim
 from frontends.datasets import RGBDFolder, downscaled
 from msn_backend.storage.submaps import SubmapStore
 from msn_backend.submaps.config import MapperConfig
+from msn_backend.submaps.field import in_bounds
 from msn_backend.submaps.mapper import MapKeyframe, Mapper
 from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, ray_z_scale
 from msn_backend.submaps.submap import SubmapState, field_nbytes
@@ -83,12 +84,10 @@ def seam_mask(mapper: Mapper, kf: MapKeyframe) -> torch.Tensor:
     o, d = camera_rays(kf.T_world_cam.float(), kf.cam, pix)
     x = o + d * (kf.depth.reshape(-1) / ray_z_scale(kf.cam, pix))[:, None]
     inside = torch.zeros(len(pix), dtype=torch.int64)
+    half = mapper.cfg.half_extent_m  # every submap's bounds sit half_extent in front of its anchor camera
     for s in mapper.submaps:
         T = torch.linalg.inv(s.T_world_submap).float()
-        xs = x @ T[:3, :3].T + T[:3, 3]
-        c = mapper.cfg
-        centre = torch.tensor([0.0, 0.0, c.half_extent_m])
-        inside += (((xs - centre) / c.half_extent_m).abs().amax(dim=-1) <= 1.0).long()
+        inside += in_bounds(x @ T[:3, :3].T + T[:3, 3], torch.tensor([0.0, 0.0, half]), half).long()
     valid = kf.depth.reshape(-1) > 0
     return ((inside >= 2) & valid).reshape(kf.cam.height, kf.cam.width)
 

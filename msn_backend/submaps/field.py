@@ -21,6 +21,11 @@ def contract(x: torch.Tensor) -> torch.Tensor:
     return torch.where(n <= 1.0, x, (2.0 - 1.0 / n) * (x / n))
 
 
+def in_bounds(x_submap: torch.Tensor, center: torch.Tensor, half_extent: float | torch.Tensor) -> torch.Tensor:
+    """(...,) whether submap-frame points lie inside a submap's (cubic, axis-aligned) bounds."""
+    return ((x_submap - center) / half_extent).abs().amax(dim=-1) <= 1.0
+
+
 def plane_coordinates(x: torch.Tensor, inner_fraction: float) -> torch.Tensor:
     """Normalised points (bounds = unit cube) to plane coordinates in [-1, 1]: the bounds span ``inner_fraction``
     of the plane linearly, the rest of space is contracted (L-infinity) onto the rim."""

@@ -18,7 +18,7 @@ import torch
 
 from msn_backend.submaps.allocation import AllocationReason, Allocator
 from msn_backend.submaps.config import MapperConfig
-from msn_backend.submaps.field import TriPlaneField
+from msn_backend.submaps.field import TriPlaneField, in_bounds
 from msn_backend.submaps.losses import depth_l1, distillation, free_space, photometric_l2
 from msn_backend.submaps.render import (
     Pinhole,
@@ -97,6 +97,8 @@ class Mapper:
         self._version = 0  # bumped whenever keyframes or poses change, so the stacked batch source is rebuilt
         self._source_key: tuple | None = None
         self._source: dict[str, torch.Tensor] = {}
+        self._teacher_key: tuple | None = None
+        self._T_cam_teacher = torch.zeros(0, 4, 4)
         self.iterations = 0
         self.distill_steps = 0
 
@@ -249,7 +251,7 @@ class Mapper:
         T_teacher_student = T_teacher_student.to(x_student.device)
         x_teacher = x_student @ T_teacher_student[:3, :3].T + T_teacher_student[:3, 3]
         f = teacher.field
-        inside = ((x_teacher - f.center) / f.half_extent).abs().amax(dim=-1) <= 1.0
+        inside = in_bounds(x_teacher, f.center, f.half_extent)
         if not bool(inside.any()):
             return None
         x_teacher, x_student = x_teacher[inside], x_student[inside]
@@ -263,8 +265,11 @@ class Mapper:
     def _teacher_visibility(self, teacher: Submap, x_teacher: torch.Tensor) -> torch.Tensor:
         """Per point, the share of the teacher's keyframes whose frustum (within far_m) contains it."""
         kfs = [self.keyframes[k] for k in teacher.keyframes]
-        T_cam_teacher = torch.stack([torch.linalg.inv(teacher.T_submap(kf.T_world_cam)) for kf in kfs])
-        T_cam_teacher = T_cam_teacher.to(torch.float32).to(x_teacher.device)
+        key = (teacher.id, self._version)  # the poses change only with new keyframes or estimates
+        if self._teacher_key != key:
+            T = torch.stack([torch.linalg.inv(teacher.T_submap(kf.T_world_cam)) for kf in kfs])
+            self._T_cam_teacher, self._teacher_key = T.to(torch.float32).to(x_teacher.device), key
+        T_cam_teacher = self._T_cam_teacher
         p = torch.einsum("kij,nj->kni", T_cam_teacher[:, :3, :3], x_teacher) + T_cam_teacher[:, None, :3, 3]
         cam = kfs[0].cam
         z = p[..., 2]

@@ -109,7 +109,7 @@ def _thumbnails(view: GraphView, max_count: int = MAX_THUMBNAILS, width: int = T
         return []
     import cv2
 
-    from frontends.datasets import decode_rgb
+    from frontends.datasets import decode_rgb, scale_intrinsics
     from msn_backend import schema
     from msn_backend.storage.journal import MessageEntry, read_journal
     from msn_backend.storage.session import SessionDir
@@ -134,11 +134,9 @@ def _thumbnails(view: GraphView, max_count: int = MAX_THUMBNAILS, width: int = T
             rgb = decode_rgb(kf.rgb)
         except ValueError:
             continue
-        k = kf.intrinsics
-        s = width / k.width
-        height = max(1, round(k.height * s))
-        thumb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
-        out.append((kf.robot, kf.id, row, (k.fx * s, k.fy * s, (k.cx + 0.5) * s - 0.5, (k.cy + 0.5) * s - 0.5), thumb))
+        k = scale_intrinsics(kf.intrinsics, width, max(1, round(kf.intrinsics.height * width / kf.intrinsics.width)))
+        thumb = cv2.resize(rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
+        out.append((kf.robot, kf.id, row, (k.fx, k.fy, k.cx, k.cy), thumb))
     return out
 
 

@@ -4,12 +4,11 @@ import json
 
 import numpy as np
 import pytest
-import zenoh
 
 from frontends.datasets import MissingImage
 from frontends.readers import open_dataset
 from frontends.replay import PoseSource, ReplayConfig, replay
-from msn_backend.wire import client_config
+from msn_backend.wire import query
 from tests.conftest import DATA
 
 LIVING_ROOM = DATA / "rgbd" / "open3d_livingroom1_clean_micro"
@@ -17,11 +16,7 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def backend_state(endpoint: str) -> dict:
-    s = zenoh.open(client_config([endpoint]))
-    try:
-        return json.loads(next(iter(s.get("msn/backend/state", timeout=10.0))).ok.payload.to_string())
-    finally:
-        s.close()
+    return json.loads(query(endpoint, "msn/backend/state"))
 
 
 @pytest.mark.parametrize("poses", [PoseSource.TRACK, PoseSource.REFERENCE])

@@ -19,7 +19,7 @@ from frontends.datasets import RGBDFolder, downscaled, keyframe_from_frame, pose
 from msn_backend import schema
 from msn_backend.schema import EventKind, RelativeKind, RelativePose, RenderReply, RenderRequest
 from msn_backend.storage.session import Snapshot
-from msn_backend.wire import client_config
+from msn_backend.wire import client_config, query
 from tests.conftest import DATA
 
 pytestmark = pytest.mark.timeout(300)
@@ -106,9 +106,7 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
         assert c.wait_acked(timeout=60)
         deadline = time.monotonic() + 60
         while True:
-            snap = msgspec.msgpack.decode(
-                get(backend.endpoint, "msn/backend/graph").ok.payload.to_bytes(), type=Snapshot
-            )
+            snap = msgspec.msgpack.decode(query(backend.endpoint, "msn/backend/graph"), type=Snapshot)
             after = get_json(backend.endpoint, "msn/backend/map")
             T_graph = graph_poses(snap)
             moved = [
@@ -133,8 +131,7 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
 
     k = frames[3].intrinsics
     req = RenderRequest(T_world_cam=pose_from_matrix(T_ref[3]), intrinsics=k)
-    reply = get(backend.endpoint, "msn/backend/render", schema.encode(req))
-    rendered = schema.decode(reply.ok.payload.to_bytes(), RenderReply)
+    rendered = schema.decode(query(backend.endpoint, "msn/backend/render", schema.encode(req), 60.0), RenderReply)
     rgb, depth = rendered.rgb.to_numpy(), rendered.depth.to_numpy()
     assert rgb.shape == (k.height, k.width, 3) and rgb.dtype == np.uint8
     assert depth.shape == (k.height, k.width) and np.isfinite(depth).all()
@@ -143,7 +140,7 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
 
 
 def get_json(endpoint: str, key: str) -> dict:
-    return json.loads(get(endpoint, key).ok.payload.to_string())
+    return json.loads(query(endpoint, key, timeout_s=60.0))
 
 
 def wait_for_map(endpoint: str, keyframes: int, timeout: float = 60.0) -> dict:

@@ -23,7 +23,7 @@ from msn_backend.config import Initialization, ZenohConfig, config_from_dict
 from msn_backend.graph.refine import arrays_to_values, refine
 from msn_backend.inspect import load_session_graph, summarize
 from msn_backend.schema import Event, EventKind, Keyframe, Pose, PoseUpdate, RelativeKind, RelativePose
-from msn_backend.wire import client_config, zenoh_config
+from msn_backend.wire import client_config, query, zenoh_config
 from tests.conftest import REPO, data_file
 
 pytestmark = pytest.mark.timeout(300)
@@ -31,13 +31,7 @@ COV = np.diag([1e-2] * 3 + [1e-1] * 3).ravel().tolist()
 
 
 def query_json(endpoint: str, key: str = "msn/backend/state") -> dict:
-    s = zenoh.open(client_config([endpoint]))
-    try:
-        for reply in s.get(key, timeout=10.0):
-            return json.loads(reply.ok.payload.to_string())
-    finally:
-        s.close()
-    raise AssertionError(f"no reply on {key}")
+    return json.loads(query(endpoint, key))
 
 
 def graph_batches(rel: str, robot="robot", source=None):
