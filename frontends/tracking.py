@@ -154,6 +154,23 @@ def _exp(xi: np.ndarray) -> np.ndarray:
     return gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)).matrix()
 
 
+UNOBSERVED_SIGMA = 10.0
+"""Sigma (rad, m) of the weak priors that keep a window's marginals finite where the flow saw too little."""
+
+
+def _marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, keys) -> gtsam.Marginals:
+    """Marginals of the window; LM damps a rank-deficient edge (a textureless view constrains a direction
+    poorly, a Huber weight can vanish), the marginals cannot, so weak priors bound the directions nothing saw."""
+    try:
+        return gtsam.Marginals(graph, result)
+    except RuntimeError:
+        regularized = gtsam.NonlinearFactorGraph(graph)
+        weak = gtsam.noiseModel.Isotropic.Sigma(6, UNOBSERVED_SIGMA)
+        for k in keys:
+            regularized.add(gtsam.PriorFactorPose3(k, result.atPose3(k), weak))
+        return gtsam.Marginals(regularized, result)
+
+
 def _skew_rows(p: np.ndarray) -> np.ndarray:
     """(N, 3, 3) skew matrices [p]x."""
     z = np.zeros(len(p))
@@ -612,7 +629,7 @@ class Tracker:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(cfg.lm_iterations)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        return result, gtsam.Marginals(graph, result), keys
+        return result, _marginals(graph, result, keys.values()), keys
 
     def _slide(self) -> None:
         while len(self.window) > self.cfg.window:

@@ -12,6 +12,7 @@ import pytest
 
 from frontends.datasets import PRIMESENSE, RGBDFolder
 from frontends.tracking import (
+    _marginals,
     RelativeMeasurement,
     Tracker,
     TrackerConfig,
@@ -89,6 +90,22 @@ def test_relative_covariance_matches_sampling():
     xs = rng.multivariate_normal(np.zeros(12), joint, size=20000)
     d = np.array([T_ij.localCoordinates(T_i.retract(x[:6]).between(T_j.retract(x[6:]))) for x in xs])
     assert np.allclose(np.cov(d.T), cov, atol=0.05 * np.abs(cov).max())
+
+
+def test_window_marginals_survive_an_edge_that_sees_too_little():
+    """An edge with no information along x (a textureless view): LM copes, plain marginals would raise."""
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    information = np.diag([1e4, 1e4, 1e4, 0.0, 1e4, 1e4])
+    graph.add(gtsam.BetweenFactorPose3(0, 1, gtsam.Pose3(), gtsam.noiseModel.Gaussian.Information(information)))
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose3())
+    values.insert(1, gtsam.Pose3())
+    with pytest.raises(RuntimeError):
+        gtsam.Marginals(graph, values)
+    cov = _marginals(graph, values, [0, 1]).marginalCovariance(1)
+    assert np.all(np.isfinite(cov))
+    assert cov[3, 3] > 1.0 and cov[4, 4] < 1e-3  # the unseen direction is wide, the seen ones stay tight
 
 
 def test_stereo_depth_of_a_shifted_pair():
