@@ -79,7 +79,10 @@ class GraphCore:
         self._records: dict[int, FactorRecord] = {}
         self._slot: dict[int, int] = {}  # record id -> iSAM2 factor index
         self._isam = gtsam.ISAM2(isam2_params(cfg))
-        self._keys = np.zeros(0, dtype=np.uint64)  # sorted keys of the graph (iSAM2's delta block order)
+        # Sorted keys of the graph (iSAM2's delta block order) in a buffer that doubles, so a stream of
+        # new keys costs amortized O(1) per key, not a copy of every key per update.
+        self._key_buf = np.zeros(64, dtype=np.uint64)
+        self._nkeys = 0
         # Keys and iSAM2 delta at the previous changes() call: one vector diff finds what moved since, so
         # updates nobody publishes cost nothing, and a burst of updates costs one diff.
         self._mark_keys = np.zeros(0, dtype=np.uint64)
@@ -106,8 +109,19 @@ class GraphCore:
         """6x6 marginal covariance of a pose in its tangent space ([rot, trans]), from iSAM2's Bayes tree."""
         return np.asarray(self._isam.marginalCovariance(key))
 
+    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
+        """iSAM2's factors: exactly the active records (removed slots are null, which GTSAM skips).
+
+        The live graph, not a copy: read it (batch solvers copy what they keep), never add to it.
+        """
+        return self._isam.getFactorsUnsafe()
+
     def estimate(self) -> gtsam.Values:
         return self._isam.calculateEstimate()
+
+    @property
+    def _keys(self) -> np.ndarray:
+        return self._key_buf[: self._nkeys]
 
     def keys(self) -> list[int]:
         return [int(k) for k in self._keys]
@@ -184,9 +198,13 @@ class GraphCore:
         """Fresh iSAM2 from the active records, linearized at ``values`` (default: the current estimate)."""
         seed = self._estimate_with({}) if values is None else values
         ordered = list(self._records.values())
+        # Factors are immutable: the new iSAM2 shares the old one's, and builds only those it never had
+        # (records of an update that failed, damping priors).
+        old = self._isam.getFactorsUnsafe()
         graph = gtsam.NonlinearFactorGraph()
         for r in ordered:
-            graph.add(to_gtsam(r))
+            slot = self._slot.get(r.id)
+            graph.add(old.at(slot) if slot is not None else to_gtsam(r))
         used = gtsam.Values()
         for k in sorted({k for r in ordered for k in r.keys}):
             used.insert(k, seed.atPose3(k))
@@ -204,13 +222,21 @@ class GraphCore:
         for k in before.keys():
             if not seed.exists(k):
                 seed.insert(k, before.atPose3(k))
-        self.rebuild(seed)
+        recoveries: list[int] = []
+        try:
+            self.rebuild(seed)
+        except RuntimeError as exc:  # a batch point can leave a weakly tied key singular where iSAM2's was not
+            key = indeterminant_key(exc)
+            if key is None:
+                raise
+            recoveries = self._recover(key, seed)
         self.version += 1
         return UpdateResult(
             version=self.version,
             added_records=[],
             removed_records=[],
             duration_s=time.perf_counter() - t0,
+            recoveries=recoveries,
         )
 
     # -- internals ----------------------------------------------------------------------------------------
@@ -228,24 +254,23 @@ class GraphCore:
             self._slot.pop(rid, None)
 
     def _recover(self, key: int, seed: gtsam.Values) -> list[int]:
-        """Damp the failing key and rebuild from the records; repeat while other keys fail."""
+        """Damp the failing key and rebuild from the records; repeat while keys fail.
+
+        GTSAM names the variable where elimination broke down. That can be a neighbour of the key with no
+        information (one tied only by a loop whose robust weight went to zero), or a key whose damping is
+        still too weak to pass GTSAM's conditioning check: a key named again gets a ten times tighter
+        damping prior, and the keys sharing a factor with it are damped too.
+        """
         damped: list[int] = []
+        times: dict[int, int] = {}
+        pending = [key]
         for _ in range(MAX_RECOVERIES_PER_UPDATE):
             self.recoveries += 1
-            damped.append(key)
-            at = seed.atPose3(key) if seed.exists(key) else gtsam.Pose3()
-            s = self.cfg.damping_sigma
-            damping = prior_record(
-                self._next_damping_id,
-                key,
-                msg_from_pose3(at),
-                np.eye(6) * s * s,
-                kind=FactorKind.DAMPING,
-                origin=Origin(message="recovery"),
-            )
-            self._next_damping_id -= 1
-            self._records[damping.id] = damping
-            log.warning("indeterminant linear system near key %d: damping prior added, rebuilding", key)
+            for k in pending:
+                self._damp(k, seed, self.cfg.damping_sigma / 10.0 ** times.get(k, 0))
+                times[k] = times.get(k, 0) + 1
+                damped.append(k)
+            log.warning("indeterminant linear system near key(s) %s: damping prior added, rebuilding", pending)
             try:
                 self.rebuild(seed)
                 return damped
@@ -253,17 +278,39 @@ class GraphCore:
                 nxt = indeterminant_key(exc)
                 if nxt is None:
                     raise
-                key = nxt
+            pending = [nxt]
+            if nxt in times:
+                pending += sorted({k for r in self._records.values() if nxt in r.keys for k in r.keys} - set(times))
         raise GraphCoreError(f"graph stays indeterminant after damping keys {damped}")
+
+    def _damp(self, key: int, seed: gtsam.Values, sigma: float) -> None:
+        at = seed.atPose3(key) if seed.exists(key) else gtsam.Pose3()
+        damping = prior_record(
+            self._next_damping_id,
+            key,
+            msg_from_pose3(at),
+            np.eye(6) * sigma * sigma,
+            kind=FactorKind.DAMPING,
+            origin=Origin(message="recovery"),
+        )
+        self._next_damping_id -= 1
+        self._records[damping.id] = damping
 
     def _add_keys(self, new_values: dict[int, gtsam.Pose3]) -> None:
         if not new_values:
             return
         added = np.array(sorted(new_values), dtype=np.uint64)
-        if self._keys.size == 0 or added[0] > self._keys[-1]:  # the common case: ids grow
-            self._keys = np.concatenate([self._keys, added])
+        n = self._nkeys
+        if n == 0 or added[0] > self._key_buf[n - 1]:  # the common case: ids grow
+            if n + added.size > self._key_buf.size:
+                grown = np.zeros(max(2 * self._key_buf.size, n + added.size), dtype=np.uint64)
+                grown[:n] = self._key_buf[:n]
+                self._key_buf = grown
+            self._key_buf[n : n + added.size] = added
+            self._nkeys = n + added.size
         else:
-            self._keys = np.union1d(self._keys, added)
+            self._key_buf = np.union1d(self._keys, added)
+            self._nkeys = self._key_buf.size
 
     def changes(self) -> Changes:
         """Keys that moved or entered the graph since the previous call (the publisher's view).

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from factors.builders import between_record, graph_from_records, msg_from_pose3, prior_record
-from factors.records import FactorKind
+from factors.records import FactorKind, RobustKernelKind
 from msn_backend.backend import Backend
 from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.graph.core import GraphCore
@@ -126,3 +126,22 @@ def test_indeterminant_system_is_damped_not_fatal(cfg):
     more = between_record(12, FactorKind.ODOMETRY, 2, 3, recs[1].measurement, COV)
     core.update([more], {3: core.pose(2).compose(gtsam.Pose3(gtsam.Rot3.Yaw(0.1), np.array([1.0, 0, 0])))})
     assert core.has_key(3)
+
+
+def test_reseed_that_leaves_a_key_without_information_is_damped(cfg):
+    """A batch point far from a robust loop zeroes its weight: the rebuild must damp, not raise."""
+    core = GraphCore(cfg.graph)
+    recs, values = chain_records(3)
+    core.update(recs, values)
+    loose = between_record(
+        9, FactorKind.LOOP, 2, 10, msg_from_pose3(gtsam.Pose3()), COV, kernel=RobustKernelKind.DCS, kernel_param=1.0
+    )
+    core.update([loose], {10: core.pose(2)})
+    seed = core.estimate()
+    far = gtsam.Pose3(gtsam.Rot3(), np.array([1e8, 0.0, 0.0]))
+    seed.update(10, far)
+    result = core.reseed(seed)
+    assert 10 in result.recoveries
+    assert any(r.kind is FactorKind.DAMPING and r.keys == [10] for r in core.records)
+    np.testing.assert_allclose(core.pose(10).translation(), far.translation(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(poses_of(core.estimate())[:3], poses_of(seed)[:3], atol=1e-6)
