@@ -36,7 +36,7 @@ refinement:
   # Background refinements: LM from the current estimate, chordal init, or best of both.
   initialization: estimate
   # The refinement at shutdown: the same choice (best: try both, keep the lower error).
-  final_initialization: best
+  final_initialization: estimate
   # Levenberg-Marquardt iteration limit.
   max_iterations: 100
   # Levenberg-Marquardt relative error tolerance.

@@ -87,11 +87,26 @@ def robust_estimator(kind: RobustKernelKind, param: float):
     raise ValueError(f"no estimator for kernel {kind}")
 
 
+_NOISE_CACHE: dict[tuple, gtsam.noiseModel.Base] = {}
+_NOISE_CACHE_SIZE = 1024
+
+
 def noise_model(record: FactorRecord) -> gtsam.noiseModel.Base:
-    base = gaussian_noise(record.covariance)
-    if record.kernel is RobustKernelKind.NONE:
-        return base
-    return gtsam.noiseModel.Robust.Create(robust_estimator(record.kernel, record.kernel_param), base)
+    """The record's noise model; equal covariances and kernels share one (immutable) GTSAM model.
+
+    Pose graphs mostly repeat a handful of information matrices, and building a Gaussian model factors
+    its covariance: sharing, as GTSAM's own examples do, makes that a dictionary lookup.
+    """
+    key = (*record.covariance, record.kernel, record.kernel_param)
+    model = _NOISE_CACHE.get(key)
+    if model is None:
+        model = gaussian_noise(record.covariance)
+        if record.kernel is not RobustKernelKind.NONE:
+            model = gtsam.noiseModel.Robust.Create(robust_estimator(record.kernel, record.kernel_param), model)
+        if len(_NOISE_CACHE) >= _NOISE_CACHE_SIZE:
+            _NOISE_CACHE.clear()
+        _NOISE_CACHE[key] = model
+    return model
 
 
 def _kernel_from_estimator(est) -> tuple[RobustKernelKind, float]:

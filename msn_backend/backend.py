@@ -37,7 +37,7 @@ from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
 from msn_backend.graph.core import GraphCore, UpdateResult
-from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine, reply_from_outcome
+from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine_graph, reply_from_outcome
 from msn_backend.loops import gates
 from msn_backend.loops.closer import Loop, LoopCloser, LoopStatus
 from msn_backend.loops.verify import FeatureSet
@@ -65,6 +65,9 @@ log = logging.getLogger(__name__)
 
 DIGEST_WINDOW = 100_000
 """Seqs per source below the ack point whose content is still compared on a re-send."""
+WORKER_CHECK_INTERVAL_S = 0.01
+"""Commits closer together than this share one look at the refinement worker (a pipe poll per commit would
+cost a fast stream more than its updates)."""
 
 
 class InputRejected(ValueError):
@@ -182,6 +185,7 @@ class Backend:
         self._replaying = False
         self._flush_loops = False
         self._last_refine_start = -np.inf
+        self._last_worker_check = -np.inf
         self._refine_interval_s = cfg.refinement.min_interval_s
         self._worker: RefinementWorker | None = None
         if workers and cfg.refinement.enabled:
@@ -270,8 +274,8 @@ class Backend:
             self._worker.close(cancel=True)
             self._worker = None
         if final:
-            out = refine(
-                self.core.records,
+            out = refine_graph(
+                self.core.factor_graph(),
                 self.core.estimate(),
                 rc.final_initialization,
                 rc.max_iterations,
@@ -286,6 +290,15 @@ class Backend:
         if self.journal is not None:
             self.journal.close()
         return summary
+
+    def wait_ready(self) -> None:
+        """Block until the refinement worker has booted (its imports take a core for a second or so)."""
+        if self._worker is None:
+            return
+        try:
+            self._worker.wait_ready()
+        except RuntimeError as exc:
+            self._worker_failed(exc)
 
     def __enter__(self) -> Backend:
         return self
@@ -639,12 +652,7 @@ class Backend:
             ready, remove = self._join_robots(ready)
             result = self.core.update(ready, values, remove=remove)
             self._post_check(accepted)
-            for key in result.recoveries:
-                self.emit(
-                    EventKind.RECOVERY,
-                    f"indeterminant linear system near {self.keys.describe(key)}: damped and rebuilt",
-                    key=key,
-                )
+            self._emit_recoveries(result)
             self.stats.updates += 1
         if journaling and (result is not None or had_loops):  # loop decisions happen at commits: replay them
             self.journal.append(CommitEntry(self.core.version))
@@ -655,6 +663,14 @@ class Backend:
             if housekeeping:
                 self.housekeeping()
         return result
+
+    def _emit_recoveries(self, result: UpdateResult) -> None:
+        for key in result.recoveries:
+            self.emit(
+                EventKind.RECOVERY,
+                f"indeterminant linear system near {self.keys.describe(key)}: damped and rebuilt",
+                key=key,
+            )
 
     def _join_robots(self, ready: list[FactorRecord]) -> tuple[list[FactorRecord], list[int]]:
         """Drop the weak gauge prior of every robot that inter-robot factors now tie to the first robot's map.
@@ -697,8 +713,10 @@ class Backend:
             every = self.cfg.storage.snapshot_every_updates
             if self.session is not None and every > 0 and self.stats.updates % every == 0:
                 self.write_snapshot()
-        if self._worker is None:
+        now = time.perf_counter()
+        if self._worker is None or now - self._last_worker_check < WORKER_CHECK_INTERVAL_S:
             return
+        self._last_worker_check = now
         try:
             if self._worker.busy:
                 self._handle_reply(self._worker.poll())
@@ -706,7 +724,7 @@ class Backend:
             if (
                 not self._worker.busy
                 and self.stats.loops_since_refinement >= rc.min_new_loops
-                and time.perf_counter() - self._last_refine_start >= self._refine_interval_s
+                and now - self._last_refine_start >= self._refine_interval_s
             ):
                 self._start_refinement()
         except RuntimeError as exc:
@@ -750,7 +768,7 @@ class Backend:
             if self.journal is not None:
                 self.journal.append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
                 self._journal_entries += 1
-            self.core.reseed(candidate)
+            self._emit_recoveries(self.core.reseed(candidate))
             self.stats.refinements_applied += 1
         self.emit(
             EventKind.REFINEMENT,

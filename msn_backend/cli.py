@@ -61,7 +61,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
-            result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update)
+            result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update, repeat=args.repeat)
     elif args.what == "mapping":
         from msn_backend.bench import mapping
 
@@ -346,6 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0, help="loops: simulator seed")
     b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
     b.add_argument("--stride", type=int, default=1, help="tracking: use every N-th frame")
+    b.add_argument(
+        "--repeat", type=int, default=1, help="pgo: alternate this many backend and bare-iSAM2 passes, report medians"
+    )
     b.add_argument("--config", help="config preset (default configs/default.yaml)")
     b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")
     b.add_argument("--json", action="store_true", help="print one JSON object")

@@ -81,7 +81,7 @@ class RefinementConfig:
         Initialization.ESTIMATE, "Background refinements: LM from the current estimate, chordal init, or best of both."
     )
     final_initialization: Initialization = doc(
-        Initialization.BEST, "The refinement at shutdown: the same choice (best: try both, keep the lower error)."
+        Initialization.ESTIMATE, "The refinement at shutdown: the same choice (best: try both, keep the lower error)."
     )
     max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
     relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")

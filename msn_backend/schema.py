@@ -301,20 +301,41 @@ def validate_pose(pose: Pose, field: str, name: str = "") -> None:
         raise SchemaError(f"{field}.q", f"quaternion must have unit norm, got norm {norm:.9g}", name)
 
 
+_VALID_COVARIANCES: set[tuple[float, ...]] = set()
+_VALID_COVARIANCES_SIZE = 1024
+_MIRRORED = [(i * 6 + j, j * 6 + i) for i in range(6) for j in range(i + 1, 6)]
+_potrf = None
+
+
+def _cholesky_info(c: np.ndarray) -> int:
+    """LAPACK ``potrf`` status (0: positive definite); a tenth of ``np.linalg.cholesky``'s call overhead,
+    which a stream of thousands of messages a second notices. SciPy is imported on first use only."""
+    global _potrf
+    if _potrf is None:
+        from scipy.linalg.lapack import dpotrf
+
+        _potrf = dpotrf
+    return int(_potrf(c, lower=1, clean=0, overwrite_a=1)[1])
+
+
 def validate_covariance(cov: list[float], field: str, name: str = "") -> None:
     if len(cov) != 36:
         raise SchemaError(field, f"expected 36 values (6x6 row-major), got {len(cov)}", name)
+    key = tuple(cov)
+    if key in _VALID_COVARIANCES:  # front-ends often repeat a few covariances: check each once
+        return
     _finite(cov, field, name)
-    c = np.asarray(cov, dtype=float).reshape(6, 6)
-    asym = np.abs(c - c.T)
-    if asym.max() > SYMMETRY_TOL * max(1.0, float(np.abs(c).max())):
-        i, j = np.unravel_index(np.argmax(asym), c.shape)
-        raise SchemaError(field, f"covariance is not symmetric ({i},{j}): {c[i, j]} vs {c[j, i]}", name)
-    try:
-        np.linalg.cholesky(c)
-    except np.linalg.LinAlgError:
-        eig = float(np.linalg.eigvalsh(c).min())
-        raise SchemaError(field, f"covariance is not positive definite (smallest eigenvalue {eig:.3g})", name) from None
+    asym = [abs(cov[a] - cov[b]) for a, b in _MIRRORED]
+    worst = max(asym)
+    if worst > SYMMETRY_TOL * max(1.0, max(map(abs, cov))):
+        a, b = _MIRRORED[asym.index(worst)]
+        raise SchemaError(field, f"covariance is not symmetric ({a // 6},{a % 6}): {cov[a]} vs {cov[b]}", name)
+    if _cholesky_info(np.array(cov, dtype=float).reshape(6, 6)) != 0:
+        eig = float(np.linalg.eigvalsh(np.array(cov, dtype=float).reshape(6, 6)).min())
+        raise SchemaError(field, f"covariance is not positive definite (smallest eigenvalue {eig:.3g})", name)
+    if len(_VALID_COVARIANCES) >= _VALID_COVARIANCES_SIZE:
+        _VALID_COVARIANCES.clear()
+    _VALID_COVARIANCES.add(key)
 
 
 def validate_array(a: Array, field: str, name: str = "", ndim: int | None = None, cols: int | None = None) -> None:

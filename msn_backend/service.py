@@ -70,6 +70,8 @@ class GraphNode:
             alive = session.liveliness().declare_subscriber(
                 self.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
             )
+            # Ready means ready: front-ends that see the token find no worker booting beside their stream.
+            self.backend.wait_ready()
             token = session.liveliness().declare_token(self.keys.backend_alive)
             print(f"msn-backend ready: {json.dumps(self.state())}", flush=True)
             while not self.stop.is_set():

@@ -95,6 +95,7 @@ def run(
     sim_s = time.perf_counter() - t0
 
     backend = Backend.create(cfg, None, workers=True)
+    backend.wait_ready()
     t0 = time.perf_counter()
     for n, batch in enumerate(batches):
         for msg in batch:

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import gtsam
+import numpy as np
 
 from factors.builders import gaussian_noise, pose3_from_msg, robust_estimator
 from factors.records import RobustKernelKind
@@ -99,31 +100,47 @@ def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int
     return values
 
 
+def _stream_once(path: Path, batches, cfg: Config, run_dir: Path | None, progress: Progress | None):
+    """One timed pass of the backend over the stream; returns (backend, summary, stream_s, close_s)."""
+    with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
+        target = Path(run_dir) if run_dir is not None else Path(tmp) / "run"
+        backend = Backend.create(cfg, target, overwrite=run_dir is not None)
+        backend.wait_ready()  # the raw loop's clock starts after its imports too
+        t0 = time.perf_counter()
+        feed(backend, batches, progress)
+        t1 = time.perf_counter()
+        summary = backend.close()
+        t2 = time.perf_counter()
+    return backend, summary, t1 - t0, t2 - t1
+
+
 def run(
     path: str | Path,
     cfg: Config,
     run_dir: str | Path | None = None,
     progress: Progress | None = None,
     baseline: bool = True,
+    repeat: int = 1,
 ) -> dict:
+    """``repeat`` > 1 alternates bare-iSAM2 and backend passes and reports the median of each side, so one
+    slow moment of a shared machine does not decide the ratio."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
     batches = encoded_stream(path, cfg)
     out: dict = {"benchmark": "pgo", "dataset": path.name}
 
     raw_runs: list[float] = []
-    if baseline:  # once before and once after the backend, so a machine that drifts in speed hurts neither side
-        raw_s, raw_err = raw_isam2(batches, cfg)
-        raw_runs.append(raw_s)
-        out["raw_isam2_error"] = raw_err
-
-    with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
-        target = Path(run_dir) if run_dir is not None else Path(tmp) / "run"
-        backend = Backend.create(cfg, target, overwrite=run_dir is not None)
-        t0 = time.perf_counter()
-        feed(backend, batches, progress)
-        t1 = time.perf_counter()
-        summary = backend.close()
-        t2 = time.perf_counter()
+    passes: list[tuple[float, float]] = []  # (stream_s, close_s) of each backend pass
+    for i in range(repeat):
+        if baseline:  # before every pass and once after the last, so a drifting machine hurts neither side
+            raw_s, raw_err = raw_isam2(batches, cfg)
+            raw_runs.append(raw_s)
+            out["raw_isam2_error"] = raw_err
+        backend, summary, stream_s, close_s = _stream_once(
+            path, batches, cfg, run_dir if i == repeat - 1 else None, progress
+        )
+        passes.append((stream_s, close_s))
 
     robot = backend.keys.robots[0]
     records = backend.core.records
@@ -137,6 +154,8 @@ def run(
     best_name = min((n for n in batch if batch[n].values is not None), key=lambda n: batch[n].final_error)
     batch_error = batch[best_name].final_error
 
+    totals = [a + b for a, b in passes]
+    mid = sorted(range(repeat), key=lambda i: totals[i])[repeat // 2]  # the median pass (upper for even counts)
     out.update(
         poses=summary["poses"],
         factors=summary["factors"],
@@ -148,18 +167,21 @@ def run(
         p50_update_ms=summary["p50_update_ms"],
         p99_update_ms=summary["p99_update_ms"],
         max_update_ms=summary["max_update_ms"],
-        stream_s=t1 - t0,
-        final_refinement_s=t2 - t1,
-        total_s=t2 - t0,
+        stream_s=passes[mid][0],
+        final_refinement_s=passes[mid][1],
+        total_s=totals[mid],
+        repeat=repeat,
         refinements=summary["refinements_applied"],
         refinements_started=summary["refinements_started"],
         recoveries=summary["recoveries"],
         loop_kernel=cfg.graph.loop_kernel.value,
     )
+    if repeat > 1:
+        out["total_runs_s"] = totals
     if baseline:
         raw_runs.append(raw_isam2(batches, cfg)[0])
         out["raw_isam2_runs_s"] = raw_runs
-        out["raw_isam2_total_s"] = sum(raw_runs) / len(raw_runs)
+        out["raw_isam2_total_s"] = float(np.median(raw_runs))
         out["overhead_ratio"] = out["total_s"] / out["raw_isam2_total_s"]
         out["stream_overhead_ratio"] = out["stream_s"] / out["raw_isam2_total_s"]
     if run_dir is not None:

@@ -101,6 +101,7 @@ def run(path: str | Path, cfg: Config) -> dict:
         tmp = Path(tmp)
         batches = encoded_stream(path, cfg)
         backend = Backend.create(cfg, tmp / "inproc")
+        backend.wait_ready()
         t0 = time.perf_counter()
         feed(backend, batches)  # until the last pose is in the graph, as total_s over Zenoh
         out["inproc_total_s"] = time.perf_counter() - t0

@@ -92,7 +92,20 @@ def refine(
 ) -> RefineOutcome:
     """Batch LM over ``records``; with BEST, from the given estimate and from chordal init, keeping the lower."""
     t0 = time.perf_counter()
-    graph = graph_from_records(records)
+    out = refine_graph(graph_from_records(records), initial, initialization, max_iterations, relative_error_tol)
+    out.duration_s = time.perf_counter() - t0
+    return out
+
+
+def refine_graph(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    initialization: Initialization,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-7,
+) -> RefineOutcome:
+    """:func:`refine` on a built graph (in the graph node: iSAM2's own factors, nothing rebuilt)."""
+    t0 = time.perf_counter()
     initial_error = graph.error(initial)
     starts: list[str] = []
     if initialization in (Initialization.ESTIMATE, Initialization.BEST):
@@ -141,6 +154,7 @@ def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
 # -- worker process --------------------------------------------------------------------------------------
 
 _REQ = msgspec.msgpack.Decoder(RefineRequest)
+_READY = b"ready"  # the worker's first message: its imports are done
 _ENC = msgspec.msgpack.Encoder()
 
 
@@ -149,6 +163,7 @@ def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
     # (it finishes with a final refinement here), and a dead parent closes the pipe, which ends the loop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    replies.put(_READY)
     while True:
         try:
             raw = requests.get()
@@ -185,9 +200,23 @@ class RefinementWorker:
         # could not stop it: make sure an owner that never called close() still exits.
         weakref.finalize(self, _kill, self._proc)
         self._next_id = 1
+        self._ready = False
         self.in_flight: int | None = None
         self.started_at = 0.0
         self._decoder = msgspec.msgpack.Decoder(RefineReply)
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        """Block until the worker has booted (a benchmark starts its clock after this, not during the
+        worker's imports, which would take a core from the stream)."""
+        if self._ready:
+            return
+        try:
+            raw = self._replies.get(timeout=timeout)
+        except queue.Empty:
+            raise RuntimeError(f"refinement worker not ready after {timeout} s") from None
+        if raw != _READY:
+            raise RuntimeError("refinement worker sent a reply before its ready message")
+        self._ready = True
 
     @property
     def busy(self) -> bool:
@@ -231,6 +260,9 @@ class RefinementWorker:
                     if time.monotonic() >= deadline:
                         return None
                     time.sleep(min(0.01, max(0.0, deadline - time.monotonic())))
+        if raw == _READY:
+            self._ready = True
+            return self.poll(timeout)  # the reply comes after it
         self.in_flight = None
         return self._decoder.decode(raw)
 
