@@ -158,7 +158,7 @@ UNOBSERVED_SIGMA = 10.0
 """Sigma (rad, m) of the weak priors that keep a window's marginals finite where the flow saw too little."""
 
 
-def _marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, keys) -> gtsam.Marginals:
+def window_marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, keys) -> gtsam.Marginals:
     """Marginals of the window; LM damps a rank-deficient edge (a textureless view constrains a direction
     poorly, a Huber weight can vanish), the marginals cannot, so weak priors bound the directions nothing saw."""
     try:
@@ -629,7 +629,7 @@ class Tracker:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(cfg.lm_iterations)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        return result, _marginals(graph, result, keys.values()), keys
+        return result, window_marginals(graph, result, keys.values()), keys
 
     def _slide(self) -> None:
         while len(self.window) > self.cfg.window:

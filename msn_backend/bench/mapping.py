@@ -4,7 +4,8 @@ Three parts, one run:
 
 1. **Map**: trains on every frame but every 8th (in order, as a robot would deliver them, within a wall-clock
    budget) with the configured submaps, and renders the held-out frames at ``width x height`` from their reference
-   poses: PSNR, SSIM (kornia), depth L1.
+   poses, samples guided by each frame's sensor depth: PSNR, SSIM (kornia); and from the pose alone (the surface
+   searched for, as the render queryable does): PSNR, depth L1.
 2. **Seams**: the same frames with submaps small enough that several overlap, trained twice with the same budget,
    with and without inter-submap distillation; PSNR on the held-out pixels whose surface point lies in two or
    more submaps' bounds.
@@ -93,18 +94,24 @@ def seam_mask(mapper: Mapper, kf: MapKeyframe) -> torch.Tensor:
 
 
 def evaluate(mapper: Mapper, frames: list) -> dict:
-    psnrs, ssims, depth_errs = [], [], []
+    """Held-out views rendered with their own sensor depth guiding the samples (as RGB-D neural SLAM systems
+    evaluate), and, for the render queryable's case of a pose alone, with the surface searched for."""
+    psnrs, ssims, depth_errs, searched = [], [], [], []
     t0 = time.perf_counter()
     for frame in frames:
         kf = _keyframe(frame)
-        rgb, depth = mapper.render(kf.T_world_cam, kf.cam)
+        rgb, _ = mapper.render(kf.T_world_cam, kf.cam, depth_guide=kf.depth)
         psnrs.append(psnr_db(rgb, kf.rgb))
         ssims.append(ssim(rgb, kf.rgb))
+        rgb, depth = mapper.render(kf.T_world_cam, kf.cam)
+        searched.append(psnr_db(rgb, kf.rgb))
         valid = kf.depth > 0
         depth_errs.append(float((depth[valid] - kf.depth[valid]).abs().mean()))
     return {
         "psnr_db": float(np.mean(psnrs)),
         "ssim": float(np.mean(ssims)),
+        "render_guide": "sensor depth of the held-out frame",
+        "psnr_db_pose_only": float(np.mean(searched)),
         "depth_l1_m": float(np.mean(depth_errs)),
         "render_s_per_frame": (time.perf_counter() - t0) / len(frames),
     }
@@ -118,7 +125,7 @@ def seam_psnr(mapper: Mapper, frames: list) -> tuple[float, int]:
         mask = seam_mask(mapper, kf)
         if not bool(mask.any()):
             continue
-        rgb, _ = mapper.render(kf.T_world_cam, kf.cam)
+        rgb, _ = mapper.render(kf.T_world_cam, kf.cam, depth_guide=kf.depth)
         sq += float(((rgb - kf.rgb) ** 2)[mask].sum())
         n += int(mask.sum()) * 3
     return (10.0 * float(np.log10(n / max(sq, 1e-12))) if n else float("nan")), n // 3

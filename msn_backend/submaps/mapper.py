@@ -322,8 +322,16 @@ class Mapper:
         return self.resident(best.id)
 
     @torch.no_grad()
-    def render(self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:
-        """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``."""
+    def render(
+        self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192, depth_guide: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``.
+
+        ``depth_guide``: an (H, W) camera-z depth measured from this pose (an RGB-D frame), which places the
+        samples as in training instead of a coarse pass searching for the surface (pixels without one, 0,
+        still search). This is how RGB-D neural SLAM systems evaluate views; without it, the search costs
+        about 2 dB on the living room.
+        """
         if not self.submaps:
             raise RuntimeError("nothing to render yet: no submap has been created")
         s = self.submap_for(T_world_cam)
@@ -331,15 +339,24 @@ class Mapper:
         dev = self.device
         pix = pixel_grid(cam)
         o, d = camera_rays(s.T_submap(T_world_cam).to(torch.float32), cam, pix)
+        guide = None
+        if depth_guide is not None:
+            if tuple(depth_guide.shape) != (cam.height, cam.width):
+                raise ValueError(f"depth_guide is {tuple(depth_guide.shape)}, the image {(cam.height, cam.width)}")
+            guide = depth_guide.reshape(-1).float() / ray_z_scale(cam, pix)  # camera-z to distance along the ray
         rgb, depth = [], []
         for i in range(0, len(pix), chunk):
             oo, dd = o[i : i + chunk].to(dev), d[i : i + chunk].to(dev)
-            # Coarse pass for where the surface is, then the training-time sample layout around it.
-            t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
-            coarse = render_rays(s.field, oo, dd, t)
-            guess = torch.where(coarse.opacity > 0.5, surface_depth(coarse, t), 0.0)
+            measured = guide[i : i + chunk] if guide is not None else torch.zeros(len(oo))
+            guess = measured
+            if not bool((measured > 0).all()):
+                # Coarse pass for where the surface is, then the training-time sample layout around it.
+                t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
+                coarse = render_rays(s.field, oo, dd, t)
+                found = torch.where(coarse.opacity > 0.5, surface_depth(coarse, t), 0.0).cpu()
+                guess = torch.where(measured > 0, measured, found)
             t = sample_depths(
-                len(oo), c.samples, c.near_m, c.far_m, depth=guess.cpu(), depth_band=c.depth_band, perturb=False
+                len(oo), c.samples, c.near_m, c.far_m, depth=guess, depth_band=c.depth_band, perturb=False
             ).to(dev)
             out = render_rays(s.field, oo, dd, t)
             rgb.append(out.rgb.cpu())

@@ -12,13 +12,13 @@ import pytest
 
 from frontends.datasets import PRIMESENSE, RGBDFolder
 from frontends.tracking import (
-    _marginals,
     RelativeMeasurement,
     Tracker,
     TrackerConfig,
     WindowMode,
     relative_covariance,
     stereo_depth_m,
+    window_marginals,
 )
 from msn_backend.bench.loops import ate_m
 from msn_backend.bench.tracking import track_frames
@@ -103,7 +103,7 @@ def test_window_marginals_survive_an_edge_that_sees_too_little():
     values.insert(1, gtsam.Pose3())
     with pytest.raises(RuntimeError):
         gtsam.Marginals(graph, values)
-    cov = _marginals(graph, values, [0, 1]).marginalCovariance(1)
+    cov = window_marginals(graph, values, [0, 1]).marginalCovariance(1)
     assert np.all(np.isfinite(cov))
     assert cov[3, 3] > 1.0 and cov[4, 4] < 1e-3  # the unseen direction is wide, the seen ones stay tight
 

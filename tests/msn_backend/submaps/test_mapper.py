@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import pytest
 import torch
 
 from msn_backend.storage.submaps import SubmapStore
@@ -67,6 +68,25 @@ def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
     assert len(mapper.submaps) == 1
     rgb2, depth2 = mapper.render(delta @ T_cam, CAM)
     assert torch.allclose(rgb, rgb2, atol=1e-4) and torch.allclose(depth, depth2, atol=1e-3)
+
+
+def test_a_depth_guide_renders_the_measured_surface_and_an_empty_one_changes_nothing():
+    mapper = Mapper(SMALL)
+    for i, x in enumerate([0.0, 0.2, 0.4]):
+        mapper.add_keyframe(keyframe(i, pose(0.05 * i, (x, 0.0, 0.0))))
+    for _ in range(150):
+        mapper.train_step()
+    T_cam = pose(0.1, (0.3, 0.0, 0.0))
+    target, measured = rgbd(T_cam)
+    searched, _ = mapper.render(T_cam, CAM)
+    unguided, _ = mapper.render(T_cam, CAM, depth_guide=torch.zeros_like(measured))
+    assert torch.equal(searched, unguided)  # no measurement anywhere: the coarse search, bit for bit
+    guided, depth = mapper.render(T_cam, CAM, depth_guide=measured)
+    assert ((guided - target) ** 2).mean() <= ((searched - target) ** 2).mean()
+    valid = measured > 0
+    assert (depth[valid] - measured[valid]).abs().mean() < 0.2
+    with pytest.raises(ValueError, match="depth_guide"):
+        mapper.render(T_cam, CAM, depth_guide=measured[:-1])
 
 
 def test_offloaded_submaps_reload_to_the_same_render_and_memory_stays_bounded(tmp_path):
