@@ -130,7 +130,9 @@ submaps:
     # Positional-encoding octaves of the contracted point.
     frequencies: 4
     # Share of each plane's width that the submap's bounds get; contraction maps the rest of space to the rim.
-    inner_fraction: 0.5
+    inner_fraction: 0.8
+    # Rows of the submap's background colour map over ray directions (what rays that hit nothing see); 0: none.
+    background_height: 256
   # Torch device the mapping node trains and renders on: cpu, cuda, cuda:N or auto.
   device: cpu
   # Camera distance (m) from the active submap's centre that opens a new submap.
@@ -155,20 +157,24 @@ submaps:
   near_m: 0.1
   # Farthest stratified sample (m); indoor default, on the living room 8 m cost 5 dB at equal budget.
   far_m: 4.0
-  # Adam learning rate of the planes.
-  lr: 0.01
-  # Adam learning rate of the decoder MLP.
+  # Adam learning rate of the planes (1e-2 was 1.4 dB worse on the living room).
+  lr: 0.003
+  # Adam learning rate of the decoder MLP and the background map.
   mlp_lr: 0.01
-  # Weight of the metric depth L1 against the photometric L2.
-  depth_weight: 1.0
+  # Weight of the metric depth L1 against the photometric L2 (1.0 starved the colour: 0.5 dB less).
+  depth_weight: 0.1
   # Weight of the loss that empties space in front of the measured surface.
   free_space_weight: 1.0
+  # Pixels without sensor depth count as beyond range: their rays are emptied onto the background.
+  empty_without_depth: false
   # Frozen submaps' fields kept in memory; beyond it the least recently used go to disk.
   max_resident_mb: 128.0
   # The previous submap teaches the active one on points in their overlap.
   distill: true
-  # Overlap points per distillation step.
+  # Overlap points per distillation step from the student's own training samples.
   distill_points: 1024
+  # More per step near the surfaces the teacher's keyframes measured, where the student's rays may not go.
+  distill_surface_points: 1024
   # Distillation weight on occupancy agreement (paper: omega_g).
   w_g: 1.0
   # Distillation weight on colour agreement (paper: omega_c).

@@ -94,8 +94,8 @@ _NOISE_CACHE_SIZE = 1024
 def noise_model(record: FactorRecord) -> gtsam.noiseModel.Base:
     """The record's noise model; equal covariances and kernels share one (immutable) GTSAM model.
 
-    Pose graphs mostly repeat a handful of information matrices, and building a Gaussian model factors
-    its covariance: sharing, as GTSAM's own examples do, makes that a dictionary lookup.
+    Building a Gaussian model factors its covariance. Some sources repeat one covariance for every edge
+    (smallGrid3D, a simulator); for them sharing, as GTSAM's own examples do, makes that a dictionary lookup.
     """
     key = (*record.covariance, record.kernel, record.kernel_param)
     model = _NOISE_CACHE.get(key)

@@ -210,10 +210,17 @@ class RefinementWorker:
         worker's imports, which would take a core from the stream)."""
         if self._ready:
             return
-        try:
-            raw = self._replies.get(timeout=timeout)
-        except queue.Empty:
-            raise RuntimeError(f"refinement worker not ready after {timeout} s") from None
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                raw = self._replies.get(timeout=0.5)
+                break
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    code = self._proc.exitcode
+                    raise RuntimeError(f"refinement worker died while booting (exit code {code})") from None
+                if time.monotonic() >= deadline:
+                    raise RuntimeError(f"refinement worker not ready after {timeout} s") from None
         if raw != _READY:
             raise RuntimeError("refinement worker sent a reply before its ready message")
         self._ready = True

@@ -54,7 +54,9 @@ class SubmapStore:
         if not (target / FIELD).is_file():
             raise FileNotFoundError(f"{target / FIELD}: submap {submap_id} was never offloaded here")
         meta = json.loads((target / META).read_text())
-        f = TriPlaneField(FieldConfig(**meta["field"]), torch.tensor(meta["center"]), meta["half_extent"])
+        # A field saved before submaps had a background map says nothing about it: it has none.
+        field_cfg = FieldConfig(**{"background_height": 0, **meta["field"]})
+        f = TriPlaneField(field_cfg, torch.tensor(meta["center"]), meta["half_extent"])
         f.load_state_dict(load_file(str(target / FIELD), device=device))
         f.requires_grad_(False)
         return f.to(device)

@@ -15,7 +15,10 @@ class FieldConfig:
     layers: int = doc(2, "Hidden layers of the decoder MLP.")
     frequencies: int = doc(4, "Positional-encoding octaves of the contracted point.")
     inner_fraction: float = doc(
-        0.5, "Share of each plane's width that the submap's bounds get; contraction maps the rest of space to the rim."
+        0.8, "Share of each plane's width that the submap's bounds get; contraction maps the rest of space to the rim."
+    )
+    background_height: int = doc(
+        256, "Rows of the submap's background colour map over ray directions (what rays that hit nothing see); 0: none."
     )
 
 
@@ -40,16 +43,24 @@ class MapperConfig:
     far_m: float = doc(
         4.0, "Farthest stratified sample (m); indoor default, on the living room 8 m cost 5 dB at equal budget."
     )
-    lr: float = doc(1e-2, "Adam learning rate of the planes.")
-    mlp_lr: float = doc(1e-2, "Adam learning rate of the decoder MLP.")
-    depth_weight: float = doc(1.0, "Weight of the metric depth L1 against the photometric L2.")
+    lr: float = doc(3e-3, "Adam learning rate of the planes (1e-2 was 1.4 dB worse on the living room).")
+    mlp_lr: float = doc(1e-2, "Adam learning rate of the decoder MLP and the background map.")
+    depth_weight: float = doc(
+        0.1, "Weight of the metric depth L1 against the photometric L2 (1.0 starved the colour: 0.5 dB less)."
+    )
     free_space_weight: float = doc(1.0, "Weight of the loss that empties space in front of the measured surface.")
+    empty_without_depth: bool = doc(
+        False, "Pixels without sensor depth count as beyond range: their rays are emptied onto the background."
+    )
     # Memory
     max_resident_mb: float = doc(
         128.0, "Frozen submaps' fields kept in memory; beyond it the least recently used go to disk."
     )
     # Inter-submap online distillation
     distill: bool = doc(True, "The previous submap teaches the active one on points in their overlap.")
-    distill_points: int = doc(1024, "Overlap points per distillation step.")
+    distill_points: int = doc(1024, "Overlap points per distillation step from the student's own training samples.")
+    distill_surface_points: int = doc(
+        1024, "More per step near the surfaces the teacher's keyframes measured, where the student's rays may not go."
+    )
     w_g: float = doc(1.0, "Distillation weight on occupancy agreement (paper: omega_g).")
     w_c: float = doc(1.0, "Distillation weight on colour agreement (paper: omega_c).")

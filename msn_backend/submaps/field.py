@@ -57,6 +57,12 @@ class TriPlaneField(nn.Module):
             layers += [nn.Linear(width, cfg.hidden), nn.ReLU()]
             width = cfg.hidden
         self.mlp = nn.Sequential(*layers, nn.Linear(width, 4))
+        # Rays that hit nothing in range (a window onto the outdoors, the sky: no sensor depth) see a colour
+        # by direction, an equirectangular map in the submap frame: without it the field paints that texture
+        # onto the contracted rim, at a fraction of the resolution (on the living room, about 20% of the late
+        # frames' pixels, and their worst).
+        hb = cfg.background_height
+        self.background = nn.Parameter(torch.zeros(1, 3, hb, 2 * hb)) if hb > 0 else None
 
     def features(self, x_submap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(plane features, contracted point in [-2, 2]^3) of (..., 3) submap-frame points."""
@@ -73,3 +79,14 @@ class TriPlaneField(nn.Module):
         f, u = self.features(x_submap)
         out = self.mlp(torch.cat([f, positional_encoding(u, self.cfg.frequencies)], dim=-1))
         return torch.sigmoid(out[..., 0]), torch.sigmoid(out[..., 1:])
+
+    def background_rgb(self, dirs_submap: torch.Tensor) -> torch.Tensor | None:
+        """(M, 3) background colour seen along unit directions (submap frame, camera convention: y down,
+        z forward), or None for a field without a background map."""
+        if self.background is None:
+            return None
+        u = torch.atan2(dirs_submap[:, 0], dirs_submap[:, 2]) / torch.pi  # azimuth about -y, in [-1, 1]
+        v = torch.asin(dirs_submap[:, 1].clamp(-1.0, 1.0)) / (0.5 * torch.pi)  # elevation, in [-1, 1]
+        grid = torch.stack([u, v], dim=-1).reshape(1, -1, 1, 2)
+        rgb = functional.grid_sample(self.background, grid, mode="bilinear", align_corners=False)
+        return torch.sigmoid(rgb.reshape(3, -1).T)

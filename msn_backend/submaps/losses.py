@@ -27,12 +27,17 @@ def depth_l1(depth: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | No
     return (depth[m] - target[m]).abs().mean() if m.any() else depth.sum() * 0.0
 
 
-def free_space(occupancy: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, band: float) -> torch.Tensor:
-    """Occupancy of the samples (M, S) well in front of the measured surface, pushed to 0.
+def free_space(
+    occupancy: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, band: float, empty_without_depth: bool = False
+) -> torch.Tensor:
+    """Occupancy of the samples (M, S) well in front of the measured surface, pushed to 0; with
+    ``empty_without_depth``, also along rays without a measurement (beyond the sensor's range).
 
     Depth-guided training samples the surface densely and free space sparsely, so without this the field keeps
     faint floaters there that a render, which has no measured depth to guide it, runs into."""
     free = (t < (depth * (1.0 - band))[:, None]) & (depth > 0)[:, None]
+    if empty_without_depth:
+        free = free | (depth <= 0)[:, None]
     return (occupancy[free] ** 2).mean() if free.any() else occupancy.sum() * 0.0
 
 

@@ -31,6 +31,9 @@ from msn_backend.submaps.render import (
 )
 from msn_backend.submaps.submap import Submap, SubmapState, field_nbytes
 
+TEACHER_SURFACE_SAMPLES = 32768
+"""Surface points kept from a submap's keyframes when it freezes (384 KB), for teaching its successor."""
+
 
 @dataclass
 class MapKeyframe:
@@ -98,6 +101,9 @@ class Mapper:
         self._source_key: tuple | None = None
         self._source: dict[str, torch.Tensor] = {}
         self._teacher_key: tuple | None = None
+        # Points near the measured surfaces of the latest frozen submap (its frame), drawn from its keyframes'
+        # depth before their images go: what it can teach beyond the student's own rays.
+        self._teacher_surface: tuple[int, torch.Tensor] | None = None
         self._T_cam_teacher = torch.zeros(0, 4, 4)
         self.iterations = 0
         self.distill_steps = 0
@@ -138,9 +144,10 @@ class Mapper:
         c = self.cfg
         f = self._new_field()
         self.submaps.append(Submap(submap_id, anchor.kf_id, anchor.T_world_cam.clone(), f))
-        self._optimizer = torch.optim.Adam(
-            [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr}]
-        )
+        groups = [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr}]
+        if f.background is not None:
+            groups.append({"params": [f.background], "lr": c.mlp_lr})
+        self._optimizer = torch.optim.Adam(groups)
 
     def _new_field(self) -> TriPlaneField:
         """A field whose bounds sit ``half_extent_m`` in front of the anchor camera (what it looks at)."""
@@ -149,6 +156,8 @@ class Mapper:
         return f.to(self.device)
 
     def _freeze(self, s: Submap) -> None:
+        if self.cfg.distill and self.cfg.distill_surface_points > 0:
+            self._teacher_surface = (s.id, self._surface_samples(s, TEACHER_SURFACE_SAMPLES))
         s.state = SubmapState.FROZEN
         s.field.requires_grad_(False)
         for k in s.keyframes:  # training images are only needed while a submap trains
@@ -197,6 +206,23 @@ class Mapper:
             self._source_key = key
         return self._source
 
+    def _surface_samples(self, s: Submap, n: int) -> torch.Tensor:
+        """(<= n, 3) points within the depth band around surfaces the submap's keyframes measured, its frame."""
+        if not any(self.keyframes[k].rgb is not None for k in s.keyframes):
+            return torch.zeros(0, 3)
+        src = self._batch_source(s)
+        cam, g = src["cam"], self._generator
+        n_kf, n_px = src["depth"].shape
+        kf = torch.randint(n_kf, (n,), generator=g)
+        flat = torch.randint(n_px, (n,), generator=g)
+        depth = src["depth"][kf, flat]
+        keep = depth > 0
+        kf, flat, depth = kf[keep], flat[keep], depth[keep]
+        pix = torch.stack([(flat % cam.width).float(), (flat // cam.width).float()], dim=-1)
+        o, d = camera_rays(src["T_submap_cam"][kf], cam, pix)
+        jitter = 1.0 + self.cfg.depth_band * (2.0 * torch.rand(len(depth), generator=g) - 1.0)
+        return o + d * (depth / ray_z_scale(cam, pix) * jitter)[:, None]
+
     def train_step(self) -> float:
         """One optimisation step of the active submap on rays from its keyframes (poses in the submap frame),
         plus the distillation term where the previous submap overlaps."""
@@ -223,12 +249,13 @@ class Mapper:
         out = render_rays(s.field, o, d, t)
         loss = photometric_l2(out.rgb, rgb_gt) + c.depth_weight * depth_l1(out.depth, depth_gt, depth_gt > 0)
         if c.free_space_weight > 0:
-            loss = loss + c.free_space_weight * free_space(out.occupancy, t, depth_gt, c.depth_band)
+            empty = free_space(out.occupancy, t, depth_gt, c.depth_band, c.empty_without_depth)
+            loss = loss + c.free_space_weight * empty
         teacher = self.teacher()
         if teacher is not None:
             x = (o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3)
             pick = torch.randint(len(x), (c.distill_points,), generator=g).to(dev)
-            term = self._distillation(teacher, s, x[pick])
+            term = self._distillation(teacher, s, torch.cat([x[pick], self._taught_surface(teacher, s)]))
             if term is not None:
                 loss = loss + term
                 self.distill_steps += 1
@@ -243,6 +270,20 @@ class Mapper:
         if not self.cfg.distill or len(self.submaps) < 2 or self.active is None:
             return None
         return self.resident(self.submaps[-2].id)
+
+    def _taught_surface(self, teacher: Submap, student: Submap) -> torch.Tensor:
+        """``distill_surface_points`` of the teacher's surface points inside the student's bounds, student frame."""
+        n = self.cfg.distill_surface_points
+        if n <= 0 or self._teacher_surface is None or self._teacher_surface[0] != teacher.id:
+            return torch.zeros(0, 3, device=self.device)
+        points = self._teacher_surface[1]
+        if len(points) == 0:
+            return torch.zeros(0, 3, device=self.device)
+        T = (torch.linalg.inv(student.T_world_submap) @ teacher.T_world_submap).to(torch.float32)
+        x = points[torch.randint(len(points), (n,), generator=self._generator)]
+        x = (x @ T[:3, :3].T + T[:3, 3]).to(self.device)
+        f = student.field
+        return x[in_bounds(x, f.center, f.half_extent)]
 
     def _distillation(self, teacher: Submap, student: Submap, x_student: torch.Tensor) -> torch.Tensor | None:
         """The paper's teacher-student loss on the student's training samples that lie in the teacher's bounds,

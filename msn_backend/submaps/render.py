@@ -96,11 +96,17 @@ class Rendered:
     """(M, S) the field's occupancy at the samples."""
 
 
-def composite(occupancy: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor) -> Rendered:
-    """Alpha-composite samples (M, S) front to back."""
+def composite(
+    occupancy: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, background: torch.Tensor | None = None
+) -> Rendered:
+    """Alpha-composite samples (M, S) front to back, over a background colour (M, 3) where given."""
     free = torch.cumprod(torch.cat([torch.ones_like(occupancy[:, :1]), 1.0 - occupancy[:, :-1]], dim=-1), dim=-1)
     w = occupancy * free
-    return Rendered((w[..., None] * rgb).sum(dim=1), (w * t).sum(dim=1), w.sum(dim=1), w, occupancy)
+    opacity = w.sum(dim=1)
+    colour = (w[..., None] * rgb).sum(dim=1)
+    if background is not None:
+        colour = colour + (1.0 - opacity)[:, None] * background
+    return Rendered(colour, (w * t).sum(dim=1), opacity, w, occupancy)
 
 
 def surface_depth(out: Rendered, t: torch.Tensor) -> torch.Tensor:
@@ -118,4 +124,5 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tenso
     """Render rays given in the field's own (submap) frame."""
     x = origins[:, None, :] + t[..., None] * dirs[:, None, :]
     occupancy, rgb = field(x)
-    return composite(occupancy, rgb, t)
+    background = field.background_rgb(dirs) if hasattr(field, "background_rgb") else None
+    return composite(occupancy, rgb, t, background)

@@ -13,8 +13,16 @@ from msn_backend.submaps.render import camera_rays, pixel_grid
 from msn_backend.submaps.submap import SubmapState, field_nbytes
 from tests.msn_backend.submaps.test_submaps import CAM, pose, sphere_scene
 
+# A toy scene learnt in a hundred steps: small planes, few rays, and the fast (if noisier) learning rate and
+# depth weight that the living room's defaults trade for colour detail.
 SMALL = MapperConfig(
-    field=FieldConfig(resolution=32, channels=8, frequencies=2), rays=256, samples=16, far_m=6.0, half_extent_m=2.5
+    field=FieldConfig(resolution=32, channels=8, frequencies=2),
+    rays=256,
+    samples=16,
+    far_m=6.0,
+    half_extent_m=2.5,
+    lr=1e-2,
+    depth_weight=1.0,
 )
 
 

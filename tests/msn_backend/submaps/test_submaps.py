@@ -196,3 +196,22 @@ def test_free_space_loss_counts_only_samples_in_front_of_the_surface():
     loss.backward()
     assert occupancy.grad[0, 2:].abs().sum() == 0.0
     assert free_space(occupancy, t, torch.tensor([0.0]), band=0.1).item() == 0.0  # no depth, no claim
+    # Beyond the sensor's range, when the config says so: the whole ray is emptied.
+    beyond = free_space(occupancy, t, torch.tensor([0.0]), band=0.1, empty_without_depth=True)
+    assert beyond.item() == pytest.approx((0.5**2 + 0.9**2 + 1.0 + 1.0) / 5)
+
+
+def test_rays_that_hit_nothing_see_the_background_by_direction():
+    t = torch.linspace(0.1, 4.0, 8)[None].expand(2, 8)
+    occupancy = torch.tensor([[0.0] * 8, [0.0] * 3 + [1.0] * 5])
+    background = torch.tensor([[0.2, 0.4, 0.6], [0.9, 0.9, 0.9]])
+    out = composite(occupancy, torch.zeros(2, 8, 3), t, background)
+    assert torch.allclose(out.rgb[0], background[0]) and torch.allclose(out.rgb[1], torch.zeros(3))
+    field = TriPlaneField(FieldConfig(resolution=8, channels=2, background_height=16), torch.zeros(3), 1.0)
+    with torch.no_grad():
+        field.background[:, :, :, :16] = 3.0  # the half of the sphere at negative azimuth (x < 0)
+    dirs = torch.tensor([[-0.7, 0.0, 0.7], [0.7, 0.0, 0.7]])
+    rgb = field.background_rgb(dirs)
+    assert (rgb[0] > 0.9).all() and torch.allclose(rgb[1], torch.full((3,), 0.5), atol=1e-6)
+    plain = TriPlaneField(FieldConfig(resolution=8, background_height=0), torch.zeros(3), 1.0)
+    assert plain.background is None and plain.background_rgb(dirs) is None
