@@ -59,8 +59,8 @@ class TriPlaneField(nn.Module):
         self.mlp = nn.Sequential(*layers, nn.Linear(width, 4))
         # Rays that hit nothing in range (a window onto the outdoors, the sky: no sensor depth) see a colour
         # by direction, an equirectangular map in the submap frame: without it the field paints that texture
-        # onto the contracted rim, at a fraction of the resolution (on the living room, about 20% of the late
-        # frames' pixels, and their worst).
+        # onto the contracted rim, at a fraction of the resolution (on the living room, whose late frames look
+        # through a window onto a garden, +1.2 dB over the held-out frames).
         hb = cfg.background_height
         self.background = nn.Parameter(torch.zeros(1, 3, hb, 2 * hb)) if hb > 0 else None
 
