@@ -157,7 +157,7 @@ submaps:
   near_m: 0.1
   # Farthest stratified sample (m); indoor default, on the living room 8 m cost 5 dB at equal budget.
   far_m: 4.0
-  # Adam learning rate of the planes (1e-2 was 1.4 dB worse on the living room).
+  # Adam learning rate of the planes (1e-2 was 0.2 dB worse on the living room).
   lr: 0.003
   # Adam learning rate of the decoder MLP and the background map.
   mlp_lr: 0.01

@@ -43,7 +43,7 @@ class MapperConfig:
     far_m: float = doc(
         4.0, "Farthest stratified sample (m); indoor default, on the living room 8 m cost 5 dB at equal budget."
     )
-    lr: float = doc(3e-3, "Adam learning rate of the planes (1e-2 was 1.4 dB worse on the living room).")
+    lr: float = doc(3e-3, "Adam learning rate of the planes (1e-2 was 0.2 dB worse on the living room).")
     mlp_lr: float = doc(1e-2, "Adam learning rate of the decoder MLP and the background map.")
     depth_weight: float = doc(
         0.1, "Weight of the metric depth L1 against the photometric L2 (1.0 starved the colour: 0.5 dB less)."
