@@ -100,7 +100,7 @@ def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int
     return values
 
 
-def _stream_once(path: Path, batches, cfg: Config, run_dir: Path | None, progress: Progress | None):
+def _stream_once(batches, cfg: Config, run_dir: Path | None, progress: Progress | None):
     """One timed pass of the backend over the stream; returns (backend, summary, stream_s, close_s)."""
     with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
         target = Path(run_dir) if run_dir is not None else Path(tmp) / "run"
@@ -137,9 +137,7 @@ def run(
             raw_s, raw_err = raw_isam2(batches, cfg)
             raw_runs.append(raw_s)
             out["raw_isam2_error"] = raw_err
-        backend, summary, stream_s, close_s = _stream_once(
-            path, batches, cfg, run_dir if i == repeat - 1 else None, progress
-        )
+        backend, summary, stream_s, close_s = _stream_once(batches, cfg, run_dir if i == repeat - 1 else None, progress)
         passes.append((stream_s, close_s))
 
     robot = backend.keys.robots[0]

@@ -274,11 +274,10 @@ class Mapper:
     def _taught_surface(self, teacher: Submap, student: Submap) -> torch.Tensor:
         """``distill_surface_points`` of the teacher's surface points inside the student's bounds, student frame."""
         n = self.cfg.distill_surface_points
-        if n <= 0 or self._teacher_surface is None or self._teacher_surface[0] != teacher.id:
+        kept = self._teacher_surface
+        if n <= 0 or kept is None or kept[0] != teacher.id or len(kept[1]) == 0:
             return torch.zeros(0, 3, device=self.device)
-        points = self._teacher_surface[1]
-        if len(points) == 0:
-            return torch.zeros(0, 3, device=self.device)
+        points = kept[1]
         T = (torch.linalg.inv(student.T_world_submap) @ teacher.T_world_submap).to(torch.float32)
         x = points[torch.randint(len(points), (n,), generator=self._generator)]
         x = (x @ T[:3, :3].T + T[:3, 3]).to(self.device)

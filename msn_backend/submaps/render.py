@@ -124,5 +124,4 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tenso
     """Render rays given in the field's own (submap) frame."""
     x = origins[:, None, :] + t[..., None] * dirs[:, None, :]
     occupancy, rgb = field(x)
-    background = field.background_rgb(dirs) if hasattr(field, "background_rgb") else None
-    return composite(occupancy, rgb, t, background)
+    return composite(occupancy, rgb, t, field.background_rgb(dirs))
