@@ -150,6 +150,16 @@ def _inv(T: np.ndarray) -> np.ndarray:
     return Ti
 
 
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3): poses that are composed again and again (a correction per
+    pose update) would otherwise carry their rounding on, and it grows with every composition."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
 def _exp(xi: np.ndarray) -> np.ndarray:
     return gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)).matrix()
 
@@ -397,8 +407,7 @@ class Tracker:
             if kf.id in poses:
                 kf.T_world_kf = self.T_world_kf[kf.id]
             elif T_corr is not None:
-                kf.T_world_kf = T_corr @ kf.T_world_kf
-                self.T_world_kf[kf.id] = kf.T_world_kf
+                self._set_pose(kf, T_corr @ kf.T_world_kf)
         return len(known)
 
     @property
@@ -431,11 +440,15 @@ class Tracker:
         uv, z = uv[ok], z[ok]
         X = np.stack([(uv[:, 0] - self.K.cx) / self.K.fx * z, (uv[:, 1] - self.K.cy) / self.K.fy * z, z], 1)
         xy_small = np.stack([(uv[:, 0] + 0.5) * self._sx - 0.5, (uv[:, 1] + 0.5) * self._sy - 0.5], 1)
-        kf = _Keyframe(self._next_id, frame_index, stamp_ns, gray, depth_m, uv, xy_small, X, T_world_kf.copy())
+        kf = _Keyframe(self._next_id, frame_index, stamp_ns, gray, depth_m, uv, xy_small, X, T_world_kf)
         self._next_id += 1
         self.window.append(kf)
-        self.T_world_kf[kf.id] = kf.T_world_kf
+        self._set_pose(kf, T_world_kf)
         return kf
+
+    def _set_pose(self, kf: _Keyframe, T_world_kf: np.ndarray) -> None:
+        kf.T_world_kf = _rigid(T_world_kf)
+        self.T_world_kf[kf.id] = kf.T_world_kf
 
     def _project(self, P: np.ndarray) -> np.ndarray:
         z = P[:, 2]
@@ -556,8 +569,7 @@ class Tracker:
             odo = self._measure_pair(prev, new) or odo
         self.edges.append(_Edge(prev.id, new.id, odo))
         if cfg.mode is WindowMode.FRAME_TO_KEYFRAME:
-            new.T_world_kf = prev.T_world_kf @ odo.T_src_dst
-            self.T_world_kf[new.id] = new.T_world_kf
+            self._set_pose(new, prev.T_world_kf @ odo.T_src_dst)
             self._slide()
             cov = np.linalg.inv(odo.information)
             return [RelativeMeasurement(RelativeKind.ODOMETRY, prev.id, new.id, odo.T_src_dst, 0.5 * (cov + cov.T))]
@@ -577,8 +589,7 @@ class Tracker:
                 loops.append(kf.id)
         result, marginals, keys = self._solve()
         for kf in self.window:
-            kf.T_world_kf = result.atPose3(keys[kf.id]).matrix()
-            self.T_world_kf[kf.id] = kf.T_world_kf
+            self._set_pose(kf, result.atPose3(keys[kf.id]).matrix())
         out = []
         for kind, i in [(RelativeKind.ODOMETRY, prev.id)] + [(RelativeKind.LOOP, i) for i in loops]:
             Ti, Tj = self.T_world_kf[i], new.T_world_kf

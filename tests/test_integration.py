@@ -12,9 +12,11 @@ from tests.conftest import DATA, data_file
 
 def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     """Run ``msn-backend ARGS`` in a child process, as a user would."""
-    return subprocess.run(
-        [sys.executable, "-m", "msn_backend.cli", *args], capture_output=True, text=True, timeout=300, check=check
-    )
+    out = subprocess.run([sys.executable, "-m", "msn_backend.cli", *args], capture_output=True, text=True, timeout=300)
+    if check and out.returncode != 0:
+        # The child's own words, so that a CI log says why it failed.
+        pytest.fail(f"msn-backend {' '.join(args)} exited {out.returncode}\n{out.stdout[-3000:]}\n{out.stderr[-6000:]}")
+    return out
 
 
 def test_small_grid_streamed_matches_batch_lm(cfg, tmp_path):

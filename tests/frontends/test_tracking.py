@@ -211,6 +211,40 @@ def test_pose_update_moves_the_reference_frame(livingroom):
         assert np.allclose(r.T_world_cam, T_corr @ r_twin.T_world_cam, atol=1e-4)
 
 
+def _rotation_error(T: np.ndarray) -> float:
+    R = T[:3, :3]
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def test_pose_updates_keep_keyframe_poses_rigid(livingroom):
+    """A correction is composed with poses that went through float products; its rounding must not compound.
+
+    A keyframe the backend does not know yet moves with the correction, update after update, and so did its
+    rounding: it doubled per update until the window's poses were no rotations at all (a demo crashed in the
+    window's marginals). Here every pose starts 1e-7 away from a rotation, the way such drift begins.
+    """
+    tracker = Tracker(livingroom.intrinsics, TrackerConfig())
+    for i in range(0, 18, 3):
+        f = livingroom[i]
+        tracker.track(f.rgb, f.depth_m, f.index)
+    for kf in tracker.window:
+        kf.T_world_kf = kf.T_world_kf.copy()
+        kf.T_world_kf[:3, :3] *= 1 + 1e-7
+        tracker.T_world_kf[kf.id] = kf.T_world_kf
+    ids = sorted(tracker.T_world_kf)[:-2]  # the backend lags two keyframes behind
+    rows = []
+    for i in ids:
+        p = gtsam.Pose3(gtsam.Rot3.ClosestTo(tracker.T_world_kf[i][:3, :3]), tracker.T_world_kf[i][:3, 3])
+        q = p.rotation().toQuaternion()
+        rows.append([*p.translation(), q.x(), q.y(), q.z(), q.w()])
+    update = PoseUpdate(graph_version=1, robot="r0", ids=ids, poses=Array.from_numpy(np.array(rows)))
+    tracker.apply_pose_update(update)
+    assert max(_rotation_error(kf.T_world_kf) for kf in tracker.window) < 1e-12
+    f = livingroom[18]
+    tracker.track(f.rgb, f.depth_m, f.index)
+    assert max(_rotation_error(T) for T in tracker.T_world_kf.values()) < 1e-12
+
+
 def test_frame_to_keyframe_mode_sends_only_odometry(livingroom):
     cfg = dataclasses.replace(TrackerConfig(), mode=WindowMode.FRAME_TO_KEYFRAME)
     tracker = Tracker(livingroom.intrinsics, cfg)
