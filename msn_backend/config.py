@@ -155,6 +155,10 @@ class ZenohConfig:
     connect: list[str] = doc([], "Routers to connect to instead of (or besides) listening.")
     multicast_scouting: bool = doc(False, "Zenoh multicast scouting; must stay off on shared machines.")
     gossip_scouting: bool = doc(False, "Zenoh gossip scouting; must stay off on shared machines.")
+    moved_poses_max_delay_s: float = doc(
+        1.0,
+        "New poses are published at once; poses that moved wait while input keeps coming, at most this long.",
+    )
 
 
 @dataclass

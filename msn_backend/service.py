@@ -43,6 +43,9 @@ MAX_BATCH = 256
 POLL_S = 0.0005
 LINGER_S = 0.0005
 CHANNEL = 100_000
+MOVED_LINGER_S = 0.002
+"""After an update, how long input may pre-empt publishing what else moved: a front-end answers its new pose
+with the next one, and that should not wait behind a map-sized PoseUpdate."""
 
 
 class GraphNode:
@@ -54,7 +57,10 @@ class GraphNode:
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
         self._acked: dict[str, int] = {}
-        self._published_version = 0  # graph version of the last PoseUpdate (after --resume: all poses once)
+        self._published_version = 0  # graph version of the last full PoseUpdate (after --resume: all poses once)
+        self._fresh: tuple[int, set[int]] = (0, set())  # (version, keys) of the last new-poses publish
+        self._moved_at = 0.0
+        self._stash: list = []  # samples taken while deciding whether to publish what moved
         self._started = time.time()
         self.backend.on_event = self._publish_event
         self._session = session
@@ -102,7 +108,8 @@ class GraphNode:
     # -- one round of work --------------------------------------------------------------------------------
 
     def _step(self, inbound, queries_state, queries_graph, alive, samples_only: bool = False) -> bool:
-        samples = self._drain(inbound)
+        samples, self._stash = self._stash, []
+        samples += self._drain(inbound, MAX_BATCH - len(samples))
         if samples and len(samples) < MAX_BATCH:
             # A front-end sends a pose as a burst (keyframe, odometry, loops): linger a moment so one update
             # takes the whole burst instead of splitting it over two iSAM2 updates.
@@ -111,14 +118,16 @@ class GraphNode:
         for s in samples:
             self._ingest(s)
         if samples:
-            self.backend.commit(housekeeping=False)
-            self._publish_poses()
+            result = self.backend.commit(housekeeping=False)
+            if result is not None:
+                self._publish_new(result.new_keys)
         self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
-        self._publish_poses()  # what an applied refinement moved
+        if not samples_only and self._moved_due(inbound):
+            self._publish_poses()  # what moved: loop closures, applied refinements
         self._publish_acks()
         if self.rerun is not None:  # throttled: most calls return at once
             self.rerun.update(self.backend, self._published_version)
-        busy = bool(samples)
+        busy = bool(samples or self._stash)
         if samples_only:
             return busy
         while (q := queries_state.try_recv()) is not None:
@@ -189,20 +198,44 @@ class GraphNode:
             log.warning("%s: %s", ev.kind.value, ev.message)
         self._put(self.keys.out(ev.robot or "backend", "events"), ev)
 
+    def _publish_new(self, keys: list[int]) -> None:
+        """The poses an update added, at once and in a small message: a tracker waits for exactly those. What
+        else moved follows in :meth:`_publish_poses`, which need not find out before these go."""
+        version = self.backend.core.version
+        self._fresh = (version, set(keys))
+        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
+        self._publish_anchors(version, keys)
+        self._publish_pose_rows(version, keys)
+
+    def _moved_due(self, inbound) -> bool:
+        """Whether to publish what moved now, or first serve input that is waiting or about to arrive."""
+        if self.backend.core.version == self._published_version:
+            return False
+        if time.monotonic() - self._moved_at >= self.cfg.zenoh.moved_poses_max_delay_s:
+            return True
+        deadline = time.monotonic() + MOVED_LINGER_S
+        while (s := inbound.try_recv()) is None:
+            if time.monotonic() >= deadline:
+                return True
+            time.sleep(POLL_S)
+        self._stash.append(s)
+        return False
+
     def _publish_poses(self) -> None:
-        """What changed since the last publish: new poses first, in a small message (a tracker waits for
-        exactly those), then everything else that moved; both carry the same graph version."""
+        """Everything that changed since the last call, except the poses :meth:`_publish_new` has just sent at
+        this very graph version."""
         core = self.backend.core
         if core.version == self._published_version:
             return
         self._published_version = core.version
+        self._moved_at = time.monotonic()
         changes = core.changes()
-        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
-        self._publish_anchors(changes.version, changes.new + changes.moved)
-        if changes.new:
-            self._publish_pose_rows(changes.version, changes.new)
-        if changes.moved:
-            self._publish_pose_rows(changes.version, changes.moved)
+        fresh_version, fresh = self._fresh
+        if fresh_version != changes.version:  # a later version (an applied refinement) may have moved them
+            fresh = set()
+        keys = changes.moved + [k for k in changes.new if k not in fresh]
+        self._publish_anchors(changes.version, keys)
+        self._publish_pose_rows(changes.version, keys)
 
     def _publish_pose_rows(self, version: int, keys: list[int]) -> None:
         kinds, robots, indices = self.backend.keys.split(keys)

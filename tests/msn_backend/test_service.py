@@ -60,10 +60,25 @@ def test_stream_end_to_end(backend_process, tmp_path):
     state = query_json(backend.endpoint)
     assert state["poses"] == 125 and state["factors"] == 298 and state["messages"] == 422
     s = zenoh.open(client_config([backend.endpoint]))
-    graph = [r for r in s.get("msn/backend/graph", timeout=10.0)]
+    deadline = time.monotonic() + 30
+    while True:  # what moved is published once the input pauses; a refinement may move things once more
+        graph = [r for r in s.get("msn/backend/graph", timeout=10.0)]
+        snap = msgspec.msgpack.decode(graph[0].ok.payload.to_bytes())
+        if max(u.graph_version for u in updates) >= snap["graph_version"] or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
     s.close()
-    snap = msgspec.msgpack.decode(graph[0].ok.payload.to_bytes())
     assert len(snap["records"]) == 298
+    # A subscriber that keeps the latest pose of each id holds the backend's estimate (to change_tolerance).
+    latest: dict[int, np.ndarray] = {}
+    for u in sorted(updates, key=lambda u: u.graph_version):
+        latest.update(u.pose_of())
+    estimate = np.frombuffer(snap["poses"]).reshape(-1, 7)
+    indices = [k & ((1 << 48) - 1) for k in snap["keys"]]
+    assert sorted(latest) == sorted(indices) == list(range(125))
+    for i, row in zip(indices, estimate, strict=True):
+        assert np.allclose(latest[i][:3], row[:3], atol=1e-5)
+        assert min(np.abs(latest[i][3:] - row[3:]).max(), np.abs(latest[i][3:] + row[3:]).max()) < 1e-5
     backend.signal(signal.SIGTERM)
     assert backend.wait() == 0
     assert "msn-backend stopped" in backend.output()
