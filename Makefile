@@ -27,6 +27,7 @@ bench: venv
 	@for g in sphere2500/sphere2500.g2o parking-garage/parking-garage.g2o smallGrid3D/smallGrid3D.g2o; do \
 		$(BIN)/msn-backend bench pgo $(DATA)/posegraphs/$$g --repeat 3 --json | tail -n 1; \
 	done
+	@$(BIN)/msn-backend bench transport $(DATA)/posegraphs/sphere2500/sphere2500.g2o --repeat 3 --json | tail -n 1
 	@for s in 00 05; do \
 		$(BIN)/msn-backend bench loops $(DATA)/trajectories/kitti_odometry_gt/$$s.txt --outliers 0.5 --json | tail -n 1; \
 	done

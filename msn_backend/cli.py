@@ -86,7 +86,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from msn_backend.bench import transport
 
-        result = transport.run(args.path, cfg)
+        result = transport.run(args.path, cfg, repeat=args.repeat)
     _print_report(result, args.json)
     return 0
 
@@ -347,7 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
     b.add_argument("--stride", type=int, default=1, help="tracking: use every N-th frame")
     b.add_argument(
-        "--repeat", type=int, default=1, help="pgo: alternate this many backend and bare-iSAM2 passes, report medians"
+        "--repeat",
+        type=int,
+        default=1,
+        help="pgo, transport: alternate this many passes of each side (backend and baseline), report medians",
     )
     b.add_argument("--config", help="config preset (default configs/default.yaml)")
     b.add_argument("--run-dir", help="keep the session directory here (default: a temporary one)")

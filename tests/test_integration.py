@@ -76,7 +76,7 @@ def test_demo_runs_the_service_end_to_end(tmp_path):
 
 def test_bench_transport_json(tmp_path):
     path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
-    out = cli("bench", "transport", str(path), "--json")
+    out = cli("bench", "transport", str(path), "--repeat", "2", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for key in [
         "e2e_p50_ms",
@@ -89,6 +89,7 @@ def test_bench_transport_json(tmp_path):
     ]:
         assert key in result and result[key] > 0, key
     assert result["benchmark"] == "transport" and result["e2e_samples"] == 9
+    assert len(result["e2e_p99_runs_ms"]) == len(result["inproc_p99_runs_ms"]) == 2
 
 
 def test_rgbd_demo_runs_the_whole_system(tmp_path):

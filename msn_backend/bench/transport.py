@@ -94,36 +94,60 @@ def _over_zenoh(
     return out
 
 
-def run(path: str | Path, cfg: Config) -> dict:
+def _inproc_once(batches, cfg: Config, run_dir: Path) -> tuple[float, float]:
+    """(total_s, p99 update ms) of the in-process core over the stream, one update per pose."""
+    backend = Backend.create(cfg, run_dir)
+    backend.wait_ready()
+    t0 = time.perf_counter()
+    feed(backend, batches)  # until the last pose is in the graph, as total_s over Zenoh
+    total = time.perf_counter() - t0
+    return total, backend.close()["p99_update_ms"]
+
+
+def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
+    """``repeat`` > 1 alternates in-process and closed-loop passes and reports the median of each side: the
+    latency goal compares the two, and this machine's speed drifts between minutes."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
     out: dict = {"benchmark": "transport", "dataset": path.name}
+    inproc_total, inproc_p99, closed = [], [], []
     with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
         tmp = Path(tmp)
         batches = encoded_stream(path, cfg)
-        backend = Backend.create(cfg, tmp / "inproc")
-        backend.wait_ready()
-        t0 = time.perf_counter()
-        feed(backend, batches)  # until the last pose is in the graph, as total_s over Zenoh
-        out["inproc_total_s"] = time.perf_counter() - t0
-        summary = backend.close()
-        out["inproc_p99_update_ms"] = summary["p99_update_ms"]
         cfg_file = tmp / "config.yaml"
         cfg_file.write_text(dump_config(cfg))
-        # Latency without a backlog: each pose is sent when the previous one's PoseUpdate arrived.
-        paced = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, closed_loop=True, tag="-closed")
+        for i in range(repeat):
+            total, p99 = _inproc_once(batches, cfg, tmp / f"inproc-{i}")
+            inproc_total.append(total)
+            inproc_p99.append(p99)
+            # Latency without a backlog: each pose is sent when the previous one's PoseUpdate arrived.
+            closed.append(
+                _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, closed_loop=True, tag=f"-closed-{i}")
+            )
         one = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True)
         four = _over_zenoh(path, cfg_file, tmp, robots=4, measure_latency=False)
+    med = float(np.median(inproc_total))
     out.update(
+        inproc_total_s=med,
+        inproc_p99_update_ms=float(np.median(inproc_p99)),
         total_s=one["total_s"],
         msgs_per_s=one["msgs_per_s"],
         msgs_per_s_4_frontends=four["msgs_per_s"],
         total_s_4_frontends=four["total_s"],
-        e2e_p50_ms=paced["e2e_p50_ms"],
-        e2e_p99_ms=paced["e2e_p99_ms"],
-        e2e_samples=paced["e2e_samples"],
-        e2e_closed_loop_total_s=paced["total_s"],
+        e2e_p50_ms=float(np.median([c["e2e_p50_ms"] for c in closed])),
+        e2e_p99_ms=float(np.median([c["e2e_p99_ms"] for c in closed])),
+        e2e_samples=closed[-1]["e2e_samples"],
+        e2e_closed_loop_total_s=float(np.median([c["total_s"] for c in closed])),
         e2e_saturated_p50_ms=one["e2e_p50_ms"],
         e2e_saturated_p99_ms=one["e2e_p99_ms"],
-        overhead_ratio=one["total_s"] / out["inproc_total_s"],
+        overhead_ratio=one["total_s"] / med,
+        repeat=repeat,
     )
+    if repeat > 1:
+        out.update(
+            inproc_p99_runs_ms=inproc_p99,
+            e2e_p99_runs_ms=[c["e2e_p99_ms"] for c in closed],
+            inproc_total_runs_s=inproc_total,
+        )
     return out

@@ -155,18 +155,26 @@ def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
 
 _REQ = msgspec.msgpack.Decoder(RefineRequest)
 _READY = b"ready"  # the worker's first message: its imports are done
+PARENT_CHECK_S = 1.0
+"""How often an idle worker checks that the process that started it is still alive."""
 _ENC = msgspec.msgpack.Encoder()
 
 
 def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
     # The graph node owns this process: a Ctrl-C or SIGTERM for the process group is the parent's to handle
-    # (it finishes with a final refinement here), and a dead parent closes the pipe, which ends the loop.
+    # (it finishes with a final refinement here). A parent killed outright (SIGKILL) cannot say so, and the
+    # queue's pipe stays open (this process holds its write end too), so the loop watches the parent itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = mp.parent_process()
     replies.put(_READY)
     while True:
         try:
-            raw = requests.get()
+            raw = requests.get(timeout=PARENT_CHECK_S)
+        except queue.Empty:
+            if parent is not None and not parent.is_alive():
+                return
+            continue
         except (EOFError, OSError):
             return
         if raw is None:

@@ -185,6 +185,29 @@ def optimum(records, keys, poses):
     return gtsam.utilities.extractPose3(out.values)
 
 
+def children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(p) for p in f.read().split()]
+
+
+def wait_gone(pids: list[int], timeout: float) -> bool:
+    """Whether every process in ``pids`` has exited (a zombie awaiting its reaper counts as exited)."""
+
+    def alive(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + timeout
+    while any(alive(p) for p in pids):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
+
+
 def test_sigkill_at_random_points_then_resume(backend_process, tmp_path):
     rel = "posegraphs/smallGrid3D/smallGrid3D.g2o"
     batches = graph_batches(rel)
@@ -200,8 +223,11 @@ def test_sigkill_at_random_points_then_resume(backend_process, tmp_path):
                 c.send(m)
             if n in kill_after:
                 c.wait_acked(timeout=30, seq=batch[0].seq)  # some acknowledged, the rest in flight
+                workers = children(backend.proc.pid)
+                assert workers  # the refinement worker
                 backend.signal(signal.SIGKILL)
                 backend.wait()
+                assert wait_gone(workers, timeout=10), f"orphaned after SIGKILL of serve: {workers}"
                 backend = backend_process(run, port=backend.port, resume=True)
         assert c.wait_acked(timeout=60)
     backend.signal(signal.SIGTERM)
