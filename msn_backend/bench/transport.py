@@ -148,6 +148,7 @@ def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
         out.update(
             inproc_p99_runs_ms=inproc_p99,
             e2e_p99_runs_ms=[c["e2e_p99_ms"] for c in closed],
+            e2e_closed_loop_total_runs_s=[c["total_s"] for c in closed],
             inproc_total_runs_s=inproc_total,
         )
     return out
