@@ -281,7 +281,7 @@ class Backend:
                 rc.max_iterations,
                 rc.relative_error_tol,
             )
-            self._handle_reply(reply_from_outcome(out))
+            self._handle_reply(reply_from_outcome(out), final=True)
         summary = self.summary()
         if self.session is not None:
             self.write_snapshot()
@@ -745,7 +745,10 @@ class Backend:
         self.stats.loops_since_refinement = 0
         self.stats.refinements_started += 1
 
-    def _handle_reply(self, reply) -> None:
+    def _handle_reply(self, reply, final: bool = False) -> None:
+        """Apply a refinement that is enough better. ``min_improvement`` spares the live graph a rebuild for
+        next to nothing; the final one is applied whenever it is better at all, so a session ends at the best
+        estimate it found."""
         if reply is None:
             return
         numbers = {
@@ -762,7 +765,7 @@ class Backend:
         candidate = self._merged(arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)))
         current = self.core.error()
         proposed = self.core.error(candidate)
-        applied = proposed < current * (1.0 - self.cfg.refinement.min_improvement)
+        applied = proposed < current * (1.0 - (0.0 if final else self.cfg.refinement.min_improvement))
         self._back_off(applied)
         if applied:
             if self.journal is not None:

@@ -189,6 +189,19 @@ def test_refinement_backs_off_while_it_finds_nothing(cfg):
     assert backend.stats.refinements_applied == applied + 1 and backend._refine_interval_s == 1.0
 
 
+def test_final_refinement_is_applied_whenever_it_is_better(cfg):
+    """``min_improvement`` keeps the live graph from rebuilding for crumbs; the session still ends at the best."""
+    cfg.refinement.min_improvement = 0.5  # no background refinement could pass this
+    backend = Backend.create(cfg, None, workers=False)
+    feed(backend, encoded_stream(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"), cfg))
+    before = backend.core.error()
+    summary = backend.close()
+    assert summary["refinements_applied"] == 1
+    assert backend.core.error() < before
+    refined = [e for e in backend.events if e.kind is EventKind.REFINEMENT]
+    assert refined and refined[-1].details["applied"] == 1
+
+
 def image_kf(seq, kf_id, x, robot="r1"):
     """A keyframe with a (tiny) image: it takes part in submap allocation."""
     from frontends.datasets import encode_rgb_jpeg
