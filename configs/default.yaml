@@ -49,7 +49,7 @@ refinement:
   max_interval_s: 60.0
   # Loop closures that must arrive before another refinement is triggered.
   min_new_loops: 1
-  # Apply a refinement only if it lowers the graph error by at least this relative amount.
+  # Apply a background refinement only if it lowers the error this much (relative); the final one if lower.
   min_improvement: 0.0001
   # Run a final refinement when the session closes.
   on_shutdown: true

@@ -92,7 +92,7 @@ class RefinementConfig:
     max_interval_s: float = doc(60.0, "Upper bound of the backed-off wait between background refinements.")
     min_new_loops: int = doc(1, "Loop closures that must arrive before another refinement is triggered.")
     min_improvement: float = doc(
-        1e-4, "Apply a refinement only if it lowers the graph error by at least this relative amount."
+        1e-4, "Apply a background refinement only if it lowers the error this much (relative); the final one if lower."
     )
     on_shutdown: bool = doc(True, "Run a final refinement when the session closes.")
 
