@@ -220,7 +220,7 @@ def test_pose_updates_keep_keyframe_poses_rigid(livingroom):
     """A correction is composed with poses that went through float products; its rounding must not compound.
 
     A keyframe the backend does not know yet moves with the correction, update after update, and so did its
-    rounding: it doubled per update until the window's poses were no rotations at all (a demo crashed in the
+    rounding: it grew with each update until the window's poses were no rotations at all (a demo crashed in the
     window's marginals). Here every pose starts 1e-7 away from a rotation, the way such drift begins.
     """
     tracker = Tracker(livingroom.intrinsics, TrackerConfig())

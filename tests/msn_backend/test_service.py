@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from factors.keys import MAX_INDEX
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
 from msn_backend import schema
@@ -74,7 +75,7 @@ def test_stream_end_to_end(backend_process, tmp_path):
     for u in sorted(updates, key=lambda u: u.graph_version):
         latest.update(u.pose_of())
     estimate = np.frombuffer(snap["poses"]).reshape(-1, 7)
-    indices = [k & ((1 << 48) - 1) for k in snap["keys"]]
+    indices = [k & MAX_INDEX for k in snap["keys"]]
     assert sorted(latest) == sorted(indices) == list(range(125))
     for i, row in zip(indices, estimate, strict=True):
         assert np.allclose(latest[i][:3], row[:3], atol=1e-5)
