@@ -263,16 +263,17 @@ class Backend:
             self.commit()
         rc = self.cfg.refinement
         final = rc.enabled and rc.on_shutdown and bool(self.core.records)
-        if self._worker is not None:
+        worker, self._worker = self._worker, None
+        if worker is not None:
             # The final refinement supersedes one in flight. It runs here: nothing waits for the incremental
-            # path any more, and a short session need not wait for the worker process to boot.
+            # path any more, and a short session need not wait for the worker process to boot. The worker
+            # dies meanwhile and is reaped after it.
             try:
-                if self._worker.busy and not final:
-                    self._handle_reply(self._worker.poll(timeout=None))
+                if worker.busy and not final:
+                    self._handle_reply(worker.poll(timeout=None))
             except RuntimeError as exc:
                 log.error("refinement worker failed: %s", exc)
-            self._worker.close(cancel=True)
-            self._worker = None
+            worker.kill()
         if final:
             out = refine_graph(
                 self.core.factor_graph(),
@@ -282,6 +283,8 @@ class Backend:
                 rc.relative_error_tol,
             )
             self._handle_reply(reply_from_outcome(out), final=True)
+        if worker is not None:
+            worker.close(cancel=True)
         summary = self.summary()
         if self.session is not None:
             self.write_snapshot()

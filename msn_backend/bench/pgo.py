@@ -8,10 +8,10 @@ from __future__ import annotations
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
-import numpy as np
 
 from factors.builders import gaussian_noise, pose3_from_msg, robust_estimator
 from factors.records import RobustKernelKind
@@ -30,58 +30,73 @@ def encoded_stream(path: Path, cfg: Config) -> list[list[tuple[str, bytes]]]:
     return [[(type(m).__name__, schema.encode(m)) for m in batch] for batch in stream(graph)]
 
 
-def feed(backend: Backend, batches: list[list[tuple[str, bytes]]], progress: Progress | None = None) -> None:
-    """Decode + validate + submit each message, one commit (one iSAM2 update) per new pose."""
+def feed_batch(backend: Backend, batch: list[tuple[str, bytes]]) -> None:
+    """Decode + validate + submit each message of one batch, then one commit (one iSAM2 update)."""
     max_bytes = backend.cfg.storage.max_message_bytes
+    for type_name, raw in batch:
+        backend.submit(schema.decode(raw, type_name, max_bytes=max_bytes), raw=raw)
+    backend.commit()
+
+
+def feed(backend: Backend, batches: list[list[tuple[str, bytes]]], progress: Progress | None = None) -> None:
+    """The whole stream, one commit per new pose."""
     for n, batch in enumerate(batches):
-        for type_name, raw in batch:
-            backend.submit(schema.decode(raw, type_name, max_bytes=max_bytes), raw=raw)
-        backend.commit()
+        feed_batch(backend, batch)
         if progress is not None:
             progress(n + 1, len(batches))
 
 
-def raw_isam2(batches: list[list[tuple[str, bytes]]], cfg: Config) -> tuple[float, float]:
-    """A bare ``gtsam.ISAM2`` loop (default parameters) over the same stream; returns (seconds, final error).
+class BareISAM2:
+    """The baseline: a bare ``gtsam.ISAM2`` loop (default parameters) over the same stream, a batch a step.
 
     It builds the same factors as the backend, the configured robust kernel on loop closures included, so the
-    ratio measures the backend's machinery and not the price of a different measurement model.
+    ratio measures the backend's machinery and not the price of a different measurement model. It is the
+    loop a user would write: initial values from the current estimate.
     """
-    decoded = [[schema.decode(raw, t) for t, raw in batch] for batch in batches]
-    g = cfg.graph
-    prior_noise = gtsam.noiseModel.Diagonal.Sigmas([g.prior_sigma_rot] * 3 + [g.prior_sigma_trans] * 3)
 
-    def loop_noise(covariance):
+    def __init__(self, cfg: Config):
+        g = cfg.graph
+        self._kernel, self._kernel_param = g.loop_kernel, g.loop_kernel_param
+        self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas([g.prior_sigma_rot] * 3 + [g.prior_sigma_trans] * 3)
+        self.isam = gtsam.ISAM2()
+        self.graph = gtsam.NonlinearFactorGraph()
+
+    def _loop_noise(self, covariance):
         base = gaussian_noise(covariance)
-        if g.loop_kernel is RobustKernelKind.NONE:
+        if self._kernel is RobustKernelKind.NONE:
             return base
-        return gtsam.noiseModel.Robust.Create(robust_estimator(g.loop_kernel, g.loop_kernel_param), base)
+        return gtsam.noiseModel.Robust.Create(robust_estimator(self._kernel, self._kernel_param), base)
 
-    t0 = time.perf_counter()
-    isam = gtsam.ISAM2()
-    graph_all = gtsam.NonlinearFactorGraph()
-    for batch in decoded:
+    def step(self, batch: list) -> None:
+        """One update with one decoded batch (a new pose, its odometry and loop closures)."""
+        isam = self.isam
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         kf = batch[0]
         new_key = kf.id
         if len(batch) == 1 or batch[1].kind != schema.RelativeKind.ODOMETRY:
-            graph.add(gtsam.PriorFactorPose3(new_key, pose3_from_msg(kf.T_world_cam), prior_noise))
+            graph.add(gtsam.PriorFactorPose3(new_key, pose3_from_msg(kf.T_world_cam), self._prior_noise))
             values.insert(new_key, pose3_from_msg(kf.T_world_cam))
         for m in batch[1:]:
             T = pose3_from_msg(m.T_from_to)
-            noise = gaussian_noise(m.covariance) if m.kind == schema.RelativeKind.ODOMETRY else loop_noise(m.covariance)
+            odometry = m.kind == schema.RelativeKind.ODOMETRY
+            noise = gaussian_noise(m.covariance) if odometry else self._loop_noise(m.covariance)
             graph.add(gtsam.BetweenFactorPose3(m.from_id, m.to_id, T, noise))
-            if m.kind == schema.RelativeKind.ODOMETRY:
+            if odometry:
                 if m.to_id == new_key:
                     values.insert(new_key, isam.calculateEstimatePose3(m.from_id).compose(T))
                 else:
                     values.insert(new_key, isam.calculateEstimatePose3(m.to_id).compose(T.inverse()))
         isam.update(graph, values)
-        graph_all.push_back(graph)
-    estimate = isam.calculateEstimate()
-    seconds = time.perf_counter() - t0
-    return seconds, graph_all.error(estimate)
+        self.graph.push_back(graph)
+
+    def finish(self) -> gtsam.Values:
+        return self.isam.calculateEstimate()
+
+
+def decoded_stream(batches: list[list[tuple[str, bytes]]]) -> list[list]:
+    """The baseline's input: decoded ahead, off its clock (the backend's clock includes decoding)."""
+    return [[schema.decode(raw, t) for t, raw in batch] for batch in batches]
 
 
 def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int]) -> gtsam.Values:
@@ -100,18 +115,62 @@ def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int
     return values
 
 
-def _stream_once(batches, cfg: Config, run_dir: Path | None, progress: Progress | None):
-    """One timed pass of the backend over the stream; returns (backend, summary, stream_s, close_s)."""
+@dataclass
+class Pass:
+    """Seconds of one pass: the backend's stream and close, and the bare loop's (0 without a baseline)."""
+
+    stream_s: float
+    close_s: float
+    raw_s: float = 0.0
+    raw_error: float = float("nan")
+
+    @property
+    def total_s(self) -> float:
+        return self.stream_s + self.close_s
+
+    @property
+    def ratio(self) -> float:
+        return self.total_s / self.raw_s if self.raw_s > 0 else float("nan")
+
+
+def _pass(batches, decoded, cfg: Config, run_dir: Path | None, progress: Progress | None):
+    """One pass of the backend over the stream; returns (backend, summary, Pass).
+
+    With ``decoded`` the bare loop runs in lockstep: a batch each, taking turns at going first, each on its own
+    clock. Both sides then see the same moments of a shared machine, whose speed drifts by tens of percent
+    between separate passes here. The bare loop's iSAM2 is its own object; the two share only the process.
+    """
     with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
         target = Path(run_dir) if run_dir is not None else Path(tmp) / "run"
         backend = Backend.create(cfg, target, overwrite=run_dir is not None)
-        backend.wait_ready()  # the raw loop's clock starts after its imports too
-        t0 = time.perf_counter()
-        feed(backend, batches, progress)
-        t1 = time.perf_counter()
+        backend.wait_ready()  # the bare loop's clock starts after its imports too
+        bare = BareISAM2(cfg) if decoded is not None else None
+        ours = raw = 0.0
+        clock = time.perf_counter
+        for n, batch in enumerate(batches):
+            if bare is not None and n % 2:
+                t = clock()
+                bare.step(decoded[n])
+                raw += clock() - t
+            t = clock()
+            feed_batch(backend, batch)
+            ours += clock() - t
+            if bare is not None and not n % 2:
+                t = clock()
+                bare.step(decoded[n])
+                raw += clock() - t
+            if progress is not None:
+                progress(n + 1, len(batches))
+        t = clock()
         summary = backend.close()
-        t2 = time.perf_counter()
-    return backend, summary, t1 - t0, t2 - t1
+        close_s = clock() - t
+        result = Pass(ours, close_s)
+        if bare is not None:
+            t = clock()
+            estimate = bare.finish()
+            result.raw_s = raw + clock() - t
+            result.raw_error = bare.graph.error(estimate)
+    return backend, summary, result
 
 
 def run(
@@ -122,23 +181,18 @@ def run(
     baseline: bool = True,
     repeat: int = 1,
 ) -> dict:
-    """``repeat`` > 1 alternates bare-iSAM2 and backend passes and reports the median of each side, so one
-    slow moment of a shared machine does not decide the ratio."""
+    """``repeat`` > 1 runs that many lockstep passes and reports the one with the median overhead ratio."""
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
     batches = encoded_stream(path, cfg)
     out: dict = {"benchmark": "pgo", "dataset": path.name}
 
-    raw_runs: list[float] = []
-    passes: list[tuple[float, float]] = []  # (stream_s, close_s) of each backend pass
+    decoded = decoded_stream(batches) if baseline else None
+    passes: list[Pass] = []
     for i in range(repeat):
-        if baseline:  # before every pass and once after the last, so a drifting machine hurts neither side
-            raw_s, raw_err = raw_isam2(batches, cfg)
-            raw_runs.append(raw_s)
-            out["raw_isam2_error"] = raw_err
-        backend, summary, stream_s, close_s = _stream_once(batches, cfg, run_dir if i == repeat - 1 else None, progress)
-        passes.append((stream_s, close_s))
+        backend, summary, p = _pass(batches, decoded, cfg, run_dir if i == repeat - 1 else None, progress)
+        passes.append(p)
 
     robot = backend.keys.robots[0]
     records = backend.core.records
@@ -152,8 +206,9 @@ def run(
     best_name = min((n for n in batch if batch[n].values is not None), key=lambda n: batch[n].final_error)
     batch_error = batch[best_name].final_error
 
-    totals = [a + b for a, b in passes]
-    mid = sorted(range(repeat), key=lambda i: totals[i])[repeat // 2]  # the median pass (upper for even counts)
+    # The median pass: by overhead ratio with a baseline, else by total (upper median for even counts).
+    order = sorted(range(repeat), key=lambda i: passes[i].ratio if baseline else passes[i].total_s)
+    mid = passes[order[repeat // 2]]
     out.update(
         poses=summary["poses"],
         factors=summary["factors"],
@@ -165,9 +220,9 @@ def run(
         p50_update_ms=summary["p50_update_ms"],
         p99_update_ms=summary["p99_update_ms"],
         max_update_ms=summary["max_update_ms"],
-        stream_s=passes[mid][0],
-        final_refinement_s=passes[mid][1],
-        total_s=totals[mid],
+        stream_s=mid.stream_s,
+        final_refinement_s=mid.close_s,
+        total_s=mid.total_s,
         repeat=repeat,
         refinements=summary["refinements_applied"],
         refinements_started=summary["refinements_started"],
@@ -175,13 +230,18 @@ def run(
         loop_kernel=cfg.graph.loop_kernel.value,
     )
     if repeat > 1:
-        out["total_runs_s"] = totals
+        out["total_runs_s"] = [p.total_s for p in passes]
     if baseline:
-        raw_runs.append(raw_isam2(batches, cfg)[0])
-        out["raw_isam2_runs_s"] = raw_runs
-        out["raw_isam2_total_s"] = float(np.median(raw_runs))
-        out["overhead_ratio"] = out["total_s"] / out["raw_isam2_total_s"]
-        out["stream_overhead_ratio"] = out["stream_s"] / out["raw_isam2_total_s"]
+        out.update(
+            raw_isam2_error=mid.raw_error,
+            raw_isam2_total_s=mid.raw_s,
+            overhead_ratio=mid.ratio,
+            stream_overhead_ratio=mid.stream_s / mid.raw_s,
+            baseline_timing="lockstep",
+        )
+        if repeat > 1:
+            out["raw_isam2_runs_s"] = [p.raw_s for p in passes]
+            out["overhead_ratio_runs"] = [p.ratio for p in passes]
     if run_dir is not None:
         out["run_dir"] = str(run_dir)
     return out

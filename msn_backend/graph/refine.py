@@ -285,10 +285,15 @@ class RefinementWorker:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
+    def kill(self) -> None:
+        """Stop the worker at once without waiting for it to go (:meth:`close` reaps it)."""
+        if self._proc.is_alive():
+            self._proc.kill()
+
     def close(self, cancel: bool = False) -> None:
         """Stop the worker after the solve in flight, or at once with ``cancel``."""
-        if cancel and self._proc.is_alive():
-            self._proc.kill()
+        if cancel:
+            self.kill()
             self._proc.join(timeout=5)
         if not self._proc.is_alive():
             # Nobody reads the pipe any more: do not let interpreter exit wait on the feeder thread.

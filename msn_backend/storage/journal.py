@@ -12,10 +12,11 @@ from __future__ import annotations
 import logging
 import os
 import struct
-import threading
+import subprocess
+import sys
 import time
+import weakref
 import zlib
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -117,6 +118,87 @@ def read_journal(path: Path) -> JournalContents:
     return out
 
 
+_SYNC_HELPER = """
+import os, signal, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts it down: EOF on stdin, also if it was killed
+fd, pending = int(sys.argv[1]), b""
+while True:
+    data = os.read(0, 65536)
+    if not data:
+        break
+    pending += data
+    whole = len(pending) // 8 * 8
+    if whole:
+        target, pending = pending[whole - 8 : whole], pending[whole:]
+        os.fdatasync(fd)
+        os.write(1, target)
+"""
+
+
+class _SyncHelper:
+    """``fdatasync`` in a tiny child process that shares the journal's open file.
+
+    A sync thread costs the graph node more than the disk does: GTSAM holds the GIL through every update, so
+    each hand-over to the thread and back is a pair of context switches at the mercy of the GIL (about 0.4 ms
+    each on the 2-core CI machine, against 0.2 ms for the fdatasync). The helper reads a target entry count
+    from a pipe, syncs the file (the kernel flushes the file, whichever descriptor asks) and writes the count
+    back. It exits when its stdin closes, so a killed graph node leaves no helper behind.
+    """
+
+    def __init__(self, fd: int):
+        self._proc = subprocess.Popen(
+            [sys.executable, "-I", "-S", "-c", _SYNC_HELPER, str(fd)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            pass_fds=(fd,),
+            bufsize=0,
+        )
+        self._req = self._proc.stdin.fileno()
+        self._rep = self._proc.stdout.fileno()
+        os.set_blocking(self._rep, False)
+        self._partial = b""
+        self.requested = 0
+        self.done = 0
+        self._finalizer = weakref.finalize(self, _stop_helper, self._proc)
+
+    def request(self, target: int) -> None:
+        try:
+            os.write(self._req, target.to_bytes(8, "little"))
+        except OSError as exc:  # BrokenPipeError: it is gone
+            raise JournalError(f"journal sync helper exited (code {self._proc.poll()})") from exc
+        self.requested = target
+
+    def poll(self) -> int:
+        """The highest count the helper has synced (reads its replies without waiting)."""
+        if self.done >= self.requested:
+            return self.done
+        try:
+            data = os.read(self._rep, 4096)
+        except BlockingIOError:
+            return self.done
+        if not data:
+            raise JournalError(f"journal sync helper exited (code {self._proc.poll()})")
+        data = self._partial + data
+        whole = len(data) // 8 * 8
+        self._partial = data[whole:]
+        if whole:
+            self.done = max(self.done, int.from_bytes(data[whole - 8 : whole], "little"))
+        return self.done
+
+    def close(self) -> None:
+        self._finalizer()
+
+
+def _stop_helper(proc: subprocess.Popen) -> None:
+    try:
+        proc.stdin.close()
+        proc.wait(timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        proc.kill()
+        proc.wait()
+    proc.stdout.close()
+
+
 class Journal:
     """Appender. Open an existing journal with :meth:`open_existing` to recover its torn tail first."""
 
@@ -132,13 +214,11 @@ class Journal:
             self._fd = fd
         else:
             self._fd = _fd
-        self._syncer: ThreadPoolExecutor | None = None
-        self._inflight: Future | None = None
         self._buffer = bytearray()  # frames not yet written (commit policy: one write per group commit)
         self.appended = 0
         """Entries appended by this writer."""
-        self.durable = 0
-        """Entries of this writer known to be on disk (fsynced)."""
+        self._durable = 0
+        self._helper = _SyncHelper(self._fd) if fsync is FsyncPolicy.COMMIT else None
 
     @classmethod
     def open_existing(
@@ -177,7 +257,7 @@ class Journal:
         os.write(self._fd, encode_frame(entry))
         if self.policy is FsyncPolicy.ALWAYS:
             os.fsync(self._fd)
-        self.durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
+        self._durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
 
     def flush(self) -> None:
         """Hand buffered frames to the OS (they survive a killed process, not a power cut)."""
@@ -187,50 +267,58 @@ class Journal:
             while written < len(data):
                 written += os.write(self._fd, data[written:])
 
+    @property
+    def durable(self) -> int:
+        """Entries of this writer known to be on disk (fsynced)."""
+        if self._helper is not None:
+            try:
+                self._durable = max(self._durable, self._helper.poll())
+            except JournalError as exc:
+                self._helper_failed(exc)
+        return self._durable
+
+    def _helper_failed(self, exc: JournalError) -> None:
+        log.error("%s; the journal now syncs in the graph node itself", exc)
+        self._helper.close()
+        self._helper = None
+
     def sync(self) -> None:
         """Block until everything appended so far is durable."""
-        if self._inflight is not None:
-            self._inflight.result()
         self.flush()
         if self.durable < self.appended:
             target = self.appended
             os.fdatasync(self._fd)
-            self.durable = target
+            self._durable = target
 
     def sync_async(self) -> None:
         """Group commit: start an fsync of everything appended so far unless one is already running.
 
-        ``durable`` advances when it finishes; acknowledge only entries below ``durable``. fdatasync releases
-        the GIL, so graph updates go on meanwhile and never wait for the disk.
+        ``durable`` advances when it finishes; acknowledge only entries below ``durable``. The sync runs in a
+        helper process, so graph updates go on meanwhile and never wait for the disk.
         """
-        if self.durable >= self.appended or (self._inflight is not None and not self._inflight.done()):
+        if self.policy is not FsyncPolicy.COMMIT or self.durable >= self.appended:
             return
+        if self._helper is not None and self._helper.requested > self._durable:
+            return  # one in flight
         now = time.monotonic()
         if now - self._last_sync_start < self.min_interval_s:
             return
         self._last_sync_start = now
-        self.flush()
-        if self._syncer is None:
-            self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-sync")
-        target = self.appended
-        started = threading.Event()
-
-        def run() -> None:
-            started.set()
-            os.fdatasync(self._fd)
-            self.durable = max(self.durable, target)
-
-        self._inflight = self._syncer.submit(run)
-        # Hand the GIL over until the fsync is under way: the caller's next GTSAM call holds the GIL for its
-        # whole duration and would otherwise keep the sync thread from even starting.
-        started.wait()
+        if self._helper is not None:
+            self.flush()
+            try:
+                self._helper.request(self.appended)
+                return
+            except JournalError as exc:
+                self._helper_failed(exc)
+        self.sync()  # no helper (it died): sync here rather than never
 
     def close(self) -> None:
         if self._fd >= 0:
             self.sync()
-        if self._syncer is not None:
-            self._syncer.shutdown(wait=True)
-            self._syncer = None
+        if self._helper is not None:
+            self._helper.close()
+            self._helper = None
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1

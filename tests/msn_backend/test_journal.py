@@ -1,4 +1,5 @@
 import os
+import time
 
 import numpy as np
 import pytest
@@ -94,3 +95,36 @@ def test_resume_after_torn_write_keeps_everything_before(cfg, tmp_path):
     assert len(resumed.core.keys()) == len(batches)
     assert any("torn" in e.message for e in resumed.events)
     resumed.close()
+
+
+def wait_durable(j: Journal, target: int, timeout_s: float = 10.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while j.durable < target and time.monotonic() < deadline:
+        j.sync_async()
+        time.sleep(0.005)
+    return j.durable
+
+
+def test_group_commit_syncs_in_a_helper_and_survives_its_death(tmp_path):
+    """The commit policy's fsync runs in a helper process; if that dies, the journal syncs by itself."""
+    p = tmp_path / "journal.msnj"
+    j = Journal(p, FsyncPolicy.COMMIT)
+    helper = j._helper._proc
+    j.append(MessageEntry("RelativePose", b"a" * 100))
+    j.sync_async()
+    assert wait_durable(j, 1) == 1
+    assert read_journal(p).entries == [MessageEntry("RelativePose", b"a" * 100)]  # written before it was synced
+    helper.kill()
+    helper.wait()
+    j.append(CommitEntry(1))
+    assert wait_durable(j, 2) == 2  # the helper's exit is noticed; the sync happens in the journal instead
+    assert j._helper is None
+    j.close()
+    assert len(read_journal(p).entries) == 2
+
+
+def test_helper_exits_with_the_journal(tmp_path):
+    j = Journal(tmp_path / "journal.msnj", FsyncPolicy.COMMIT)
+    helper = j._helper._proc
+    j.close()
+    assert helper.poll() is not None
