@@ -765,10 +765,27 @@ class Backend:
             self._back_off(applied=False)
             self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **reply.attempts, **numbers)
             return
-        candidate = self._merged(arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)))
-        current = self.core.error()
+        threshold = 1.0 - (0.0 if final else self.cfg.refinement.min_improvement)
+        if reply.final_error >= reply.initial_error * threshold:
+            # The solve barely moved from the estimate it started at: nothing to gain, and no need to hold up
+            # the graph node with a whole-graph estimate and two error evaluations (tens of ms on sphere2500).
+            self._back_off(applied=False)
+            self.emit(
+                EventKind.REFINEMENT,
+                f"refinement not applied (it lowered its own start only from {reply.initial_error:.6g} to "
+                f"{reply.final_error:.6g})",
+                applied=0,
+                **reply.attempts,
+                **numbers,
+            )
+            return
+        current_values = self.core.estimate()
+        candidate = self._merged(
+            arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)), current_values
+        )
+        current = self.core.error(current_values)
         proposed = self.core.error(candidate)
-        applied = proposed < current * (1.0 - (0.0 if final else self.cfg.refinement.min_improvement))
+        applied = proposed < current * threshold
         self._back_off(applied)
         if applied:
             if self.journal is not None:
@@ -793,10 +810,9 @@ class Backend:
         grown = min(self._refine_interval_s * rc.backoff, rc.max_interval_s)
         self._refine_interval_s = rc.min_interval_s if applied else max(grown, rc.min_interval_s)
 
-    def _merged(self, refined: gtsam.Values) -> gtsam.Values:
+    def _merged(self, refined: gtsam.Values, current: gtsam.Values) -> gtsam.Values:
         """Refined poses, plus the current estimate for keys that entered the graph while it ran."""
         merged = gtsam.Values(refined)
-        current = self.core.estimate()
         for k in current.keys():
             if not merged.exists(k):
                 merged.insert(k, current.atPose3(k))
