@@ -140,7 +140,7 @@ class _SyncHelper:
 
     A sync thread costs the graph node more than the disk does: GTSAM holds the GIL through every update, so
     each hand-over to the thread and back is a pair of context switches at the mercy of the GIL (about 0.4 ms
-    each on the 2-core CI machine, against 0.2 ms for the fdatasync). The helper reads a target entry count
+    each on the 2-core development machine, against 0.2 ms for the fdatasync). The helper reads a target entry count
     from a pipe, syncs the file (the kernel flushes the file, whichever descriptor asks) and writes the count
     back. It exits when its stdin closes, so a killed graph node leaves no helper behind.
     """
