@@ -36,6 +36,9 @@ class MapperConfig:
         320, "The mapping node resamples keyframes wider than this for training (0 keeps what was sent)."
     )
     rays: int = doc(1024, "Rays per training step.")
+    catch_up_share: float = doc(
+        0.25, "Share of each step's rays for keyframes behind their fair share so far (late arrivals); the rest uniform."
+    )
     samples: int = doc(32, "Samples per training ray (and per ray of the fine rendering pass).")
     render_samples: int = doc(32, "Samples of the coarse rendering pass that finds the surface.")
     depth_band: float = doc(0.1, "Half of the samples fall within this relative band around the measured depth.")

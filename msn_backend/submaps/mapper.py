@@ -82,6 +82,71 @@ def resolve_device(name: str) -> str:
     return name
 
 
+class TrainingSet:
+    """The active submap's keyframes as ray batches come from them.
+
+    Images are appended in place as keyframes arrive (restacking all of them at every new keyframe cost about
+    10% of the iterations on the living room); poses are recomposed whenever an estimate changes; and the rays
+    drawn from each keyframe are counted, so that late keyframes can catch up (see :meth:`draw`)."""
+
+    def __init__(self, submap_id: int, cam: Pinhole, image_shape: tuple[int, ...]):
+        self.submap_id = submap_id
+        self.cam = cam
+        self.image_shape = tuple(image_shape)
+        self.pixels = int(torch.Size(image_shape).numel())
+        self.kf_ids: list[int] = []
+        self._rgb = torch.empty(0, self.pixels, 3)
+        self._depth = torch.empty(0, self.pixels)
+        self.rays_drawn = torch.zeros(0)
+        self.T_submap_cam = torch.zeros(0, 4, 4)
+
+    def __len__(self) -> int:
+        return len(self.kf_ids)
+
+    @property
+    def rgb(self) -> torch.Tensor:
+        """(K, H*W, 3)"""
+        return self._rgb[: len(self)]
+
+    @property
+    def depth(self) -> torch.Tensor:
+        """(K, H*W) metres, camera z"""
+        return self._depth[: len(self)]
+
+    def append(self, kf: MapKeyframe) -> None:
+        if kf.cam != self.cam or tuple(kf.depth.shape) != self.image_shape:
+            raise ValueError("keyframes of one submap must share intrinsics and image size")
+        n = len(self)
+        if n == self._rgb.shape[0]:  # grow by doubling: amortised O(1) copies per keyframe
+            grown = max(8, 2 * n)
+            self._rgb = torch.cat([self._rgb, torch.empty(grown - n, self.pixels, 3)])
+            self._depth = torch.cat([self._depth, torch.empty(grown - n, self.pixels)])
+        self._rgb[n] = kf.rgb.reshape(-1, 3)
+        self._depth[n] = kf.depth.reshape(-1)
+        self.kf_ids.append(kf.kf_id)
+        self.rays_drawn = torch.cat([self.rays_drawn, torch.zeros(1)])
+
+    def draw(self, n: int, catch_up_share: float, generator: torch.Generator) -> torch.Tensor:
+        """(n,) keyframe indices for a batch: ``catch_up_share`` of them from the keyframes behind their fair
+        share of the rays drawn so far (in proportion to what they lack), the rest uniformly.
+
+        Keyframes arrive one by one while training runs, so with uniform draws a keyframe's training falls with
+        its arrival time: on the living room the last held-out frames ended 1.5 to 2 dB below what training on
+        all frames at once gives them."""
+        k = len(self)
+        n_catch = int(round(n * catch_up_share))
+        picks = [torch.randint(k, (n - n_catch,), generator=generator)]
+        if n_catch > 0:
+            lacking = ((self.rays_drawn.sum() + n) / k - self.rays_drawn).clamp_min(0.0)
+            if float(lacking.sum()) > 0.0:
+                picks.append(torch.multinomial(lacking, n_catch, replacement=True, generator=generator))
+            else:
+                picks.append(torch.randint(k, (n_catch,), generator=generator))
+        kf = torch.cat(picks)
+        self.rays_drawn += torch.bincount(kf, minlength=k).to(self.rays_drawn.dtype)
+        return kf
+
+
 class Mapper:
     """The submaps of one robot. Allocation is the mapper's own (in-process use) or the graph node's
     (``add_keyframe(..., submap_id=...)``, as the mapping node does), never both."""
@@ -99,7 +164,7 @@ class Mapper:
         self._seed = seed
         self._version = 0  # bumped whenever keyframes or poses change, so the stacked batch source is rebuilt
         self._source_key: tuple | None = None
-        self._source: dict[str, torch.Tensor] = {}
+        self._training: TrainingSet | None = None
         self._teacher_key: tuple | None = None
         # Points near the measured surfaces of the latest frozen submap (its frame), drawn from its keyframes'
         # depth before their images go: what it can teach beyond the student's own rays.
@@ -147,7 +212,7 @@ class Mapper:
         groups = [{"params": [f.planes], "lr": c.lr}, {"params": f.mlp.parameters(), "lr": c.mlp_lr}]
         if f.background is not None:
             groups.append({"params": [f.background], "lr": c.mlp_lr})
-        self._optimizer = torch.optim.Adam(groups)
+        self._optimizer = torch.optim.Adam(groups, fused=True)  # one kernel per step: 0.6 ms against 3.3 ms on CPU
 
     def _new_field(self) -> TriPlaneField:
         """A field whose bounds sit ``half_extent_m`` in front of the anchor camera (what it looks at)."""
@@ -162,6 +227,7 @@ class Mapper:
         s.field.requires_grad_(False)
         for k in s.keyframes:  # training images are only needed while a submap trains
             self.keyframes[k].rgb = self.keyframes[k].depth = None
+        self._training = self._source_key = None
         self._optimizer = None
         self._touch(s)
 
@@ -189,37 +255,33 @@ class Mapper:
 
     # -- training -----------------------------------------------------------------------------------------
 
-    def _batch_source(self, s: Submap) -> dict[str, torch.Tensor]:
-        """The submap's keyframes stacked once (images, poses in the submap frame); rebuilt when they change."""
+    def _batch_source(self, s: Submap) -> TrainingSet:
+        """The submap's training set, brought up to date: new keyframes appended, poses recomposed on change."""
         key = (s.id, self._version)
         if self._source_key != key:
             kfs = [self.keyframes[k] for k in s.keyframes if self.keyframes[k].rgb is not None]
-            cam = kfs[0].cam
-            if any(kf.cam != cam or kf.depth.shape != kfs[0].depth.shape for kf in kfs):
-                raise ValueError("keyframes of one submap must share intrinsics and image size")
-            self._source = {
-                "rgb": torch.stack([kf.rgb.reshape(-1, 3) for kf in kfs]),
-                "depth": torch.stack([kf.depth.reshape(-1) for kf in kfs]),
-                "T_submap_cam": torch.stack([s.T_submap(kf.T_world_cam) for kf in kfs]).to(torch.float32),
-                "cam": cam,
-            }
+            ts = self._training
+            if ts is None or ts.submap_id != s.id or ts.kf_ids != [kf.kf_id for kf in kfs[: len(ts)]]:
+                ts = self._training = TrainingSet(s.id, kfs[0].cam, kfs[0].depth.shape)
+            for kf in kfs[len(ts) :]:
+                ts.append(kf)
+            ts.T_submap_cam = torch.stack([s.T_submap(kf.T_world_cam) for kf in kfs]).to(torch.float32)
             self._source_key = key
-        return self._source
+        return self._training
 
     def _surface_samples(self, s: Submap, n: int) -> torch.Tensor:
         """(<= n, 3) points within the depth band around surfaces the submap's keyframes measured, its frame."""
         if not any(self.keyframes[k].rgb is not None for k in s.keyframes):
             return torch.zeros(0, 3)
         src = self._batch_source(s)
-        cam, g = src["cam"], self._generator
-        n_kf, n_px = src["depth"].shape
-        kf = torch.randint(n_kf, (n,), generator=g)
-        flat = torch.randint(n_px, (n,), generator=g)
-        depth = src["depth"][kf, flat]
+        cam, g = src.cam, self._generator
+        kf = torch.randint(len(src), (n,), generator=g)
+        flat = torch.randint(src.pixels, (n,), generator=g)
+        depth = src.depth[kf, flat]
         keep = depth > 0
         kf, flat, depth = kf[keep], flat[keep], depth[keep]
         pix = torch.stack([(flat % cam.width).float(), (flat // cam.width).float()], dim=-1)
-        o, d = camera_rays(src["T_submap_cam"][kf], cam, pix)
+        o, d = camera_rays(src.T_submap_cam[kf], cam, pix)
         jitter = 1.0 + self.cfg.depth_band * (2.0 * torch.rand(len(depth), generator=g) - 1.0)
         return o + d * (depth / ray_z_scale(cam, pix) * jitter)[:, None]
 
@@ -232,14 +294,13 @@ class Mapper:
         c = self.cfg
         g = self._generator
         src = self._batch_source(s)
-        cam = src["cam"]
-        n_kf, n_px = src["depth"].shape
-        kf = torch.randint(n_kf, (c.rays,), generator=g)
-        flat = torch.randint(n_px, (c.rays,), generator=g)
+        cam = src.cam
+        kf = src.draw(c.rays, c.catch_up_share, g)
+        flat = torch.randint(src.pixels, (c.rays,), generator=g)
         pix = torch.stack([(flat % cam.width).float(), (flat // cam.width).float()], dim=-1)  # OpenCV centres
-        origins, dirs = camera_rays(src["T_submap_cam"][kf], cam, pix)
-        rgb_gt = src["rgb"][kf, flat]
-        depth_gt = src["depth"][kf, flat] / ray_z_scale(cam, pix)  # sensor depth is camera-z; the ray is longer
+        origins, dirs = camera_rays(src.T_submap_cam[kf], cam, pix)
+        rgb_gt = src.rgb[kf, flat]
+        depth_gt = src.depth[kf, flat] / ray_z_scale(cam, pix)  # sensor depth is camera-z; the ray is longer
         t = sample_depths(
             len(origins), c.samples, c.near_m, c.far_m, depth=depth_gt, depth_band=c.depth_band, generator=g
         )

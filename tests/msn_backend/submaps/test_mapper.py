@@ -8,7 +8,7 @@ import torch
 from msn_backend.storage.submaps import SubmapStore
 from msn_backend.submaps.allocation import AllocationReason
 from msn_backend.submaps.config import FieldConfig, MapperConfig
-from msn_backend.submaps.mapper import MapKeyframe, Mapper
+from msn_backend.submaps.mapper import MapKeyframe, Mapper, TrainingSet
 from msn_backend.submaps.render import camera_rays, pixel_grid
 from msn_backend.submaps.submap import SubmapState, field_nbytes
 from tests.msn_backend.submaps.test_submaps import CAM, pose, sphere_scene
@@ -61,6 +61,49 @@ def test_the_graph_nodes_allocation_is_followed():
     assert mapper.add_keyframe(keyframe(2, pose(0.0, (0.1, 0.0, 0.0))), submap_id=1) is AllocationReason.GRAPH
     assert [s.keyframes for s in mapper.submaps] == [[0, 1], [2]]
     assert [s.anchor_key for s in mapper.submaps] == [0, 2]
+
+
+def flat_keyframe(i: int, value: float) -> MapKeyframe:
+    """A keyframe whose every pixel holds ``value`` (colour) and ``1 + value`` (depth): easy to tell apart."""
+    rgb = torch.full((CAM.height, CAM.width, 3), value)
+    return MapKeyframe(kf_id=i, rgb=rgb, depth=1.0 + rgb[..., 0], T_world_cam=pose(), cam=CAM)
+
+
+def test_the_training_set_grows_in_place_and_keeps_every_image():
+    kfs = [flat_keyframe(i, i / 20) for i in range(20)]  # past two doublings of the buffer (8, 16, 32)
+    ts = TrainingSet(0, CAM, kfs[0].depth.shape)
+    for kf in kfs:
+        ts.append(kf)
+    assert len(ts) == 20 and ts.kf_ids == list(range(20))
+    assert ts.rgb.shape == (20, CAM.height * CAM.width, 3) and ts.depth.shape == (20, CAM.height * CAM.width)
+    for i, kf in enumerate(kfs):
+        assert torch.equal(ts.rgb[i], kf.rgb.reshape(-1, 3)) and torch.equal(ts.depth[i], kf.depth.reshape(-1))
+    other = MapKeyframe(kf_id=99, rgb=kfs[0].rgb[:4], depth=kfs[0].depth[:4], T_world_cam=pose(), cam=CAM)
+    with pytest.raises(ValueError, match="share intrinsics and image size"):
+        ts.append(other)
+
+
+def test_catch_up_draws_bring_a_late_keyframe_to_its_fair_share():
+    g = torch.Generator().manual_seed(0)
+    ts = TrainingSet(0, CAM, (CAM.height, CAM.width))
+    for i in range(4):
+        ts.append(flat_keyframe(i, 0.1 * i))
+    for _ in range(50):
+        ts.draw(256, 0.25, g)
+    assert float(ts.rays_drawn.sum()) == 50 * 256
+    ts.append(flat_keyframe(4, 0.9))  # arrives late, with nothing drawn from it yet
+    first = ts.draw(256, 0.25, g)
+    assert int((first == 4).sum()) >= 64  # every catch-up ray goes to the one keyframe behind its share
+    uniform = TrainingSet(0, CAM, (CAM.height, CAM.width))
+    for i in range(5):
+        uniform.append(flat_keyframe(i, 0.1 * i))
+    uniform.rays_drawn[:4] = ts.rays_drawn[:4] - torch.bincount(first, minlength=5)[:4]
+    for _ in range(200):
+        ts.draw(256, 0.25, g)
+        uniform.draw(256, 0.0, g)
+    share = ts.rays_drawn / ts.rays_drawn.sum()
+    assert abs(float(share[4]) - 0.2) < 0.02  # caught up: as many rays as the others
+    assert float(uniform.rays_drawn[4] / uniform.rays_drawn.sum()) < 0.17  # uniform draws alone stay behind
 
 
 def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
