@@ -147,7 +147,7 @@ submaps:
   image_width: 320
   # Rays per training step.
   rays: 1024
-  # Share of each step's rays for keyframes behind their fair share so far (late arrivals); the rest uniform.
+  # Share of each step's rays for keyframes behind their fair share so far (late arrivals); rest uniform.
   catch_up_share: 0.25
   # Samples per training ray (and per ray of the fine rendering pass).
   samples: 32

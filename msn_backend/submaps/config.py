@@ -37,7 +37,7 @@ class MapperConfig:
     )
     rays: int = doc(1024, "Rays per training step.")
     catch_up_share: float = doc(
-        0.25, "Share of each step's rays for keyframes behind their fair share so far (late arrivals); the rest uniform."
+        0.25, "Share of each step's rays for keyframes behind their fair share so far (late arrivals); rest uniform."
     )
     samples: int = doc(32, "Samples per training ray (and per ray of the fine rendering pass).")
     render_samples: int = doc(32, "Samples of the coarse rendering pass that finds the surface.")
