@@ -195,5 +195,5 @@ zenoh:
   multicast_scouting: false
   # Zenoh gossip scouting; must stay off on shared machines.
   gossip_scouting: false
-  # New poses are published at once; poses that moved wait while input keeps coming, at most this long.
+  # New poses go out at once; moved poses and housekeeping wait while input keeps coming, at most this long.
   moved_poses_max_delay_s: 1.0

@@ -195,6 +195,7 @@ class Backend:
         self._acked: dict[str, int] = {}
         self._closed = False
         self._pending_housekeeping = False
+        self._snapshot_updates = 0  # stats.updates at the last periodic snapshot
 
     # -- lifecycle ----------------------------------------------------------------------------------------
 
@@ -247,6 +248,7 @@ class Backend:
         finally:
             self._replaying = False
         self._journal_entries = len(contents.entries)
+        self._snapshot_updates = self.stats.updates
         self._acked = dict(self.seqs.contiguous)  # replayed entries are on disk: acknowledge them at once
         self.emit(
             EventKind.RECOVERY, f"replayed {len(contents.entries)} journal entries", entries=len(contents.entries)
@@ -707,6 +709,14 @@ class Backend:
         dropped = set(drop)
         return [r for r in ready if r.id not in dropped], drop
 
+    def housekeeping_due(self) -> bool:
+        """Whether :meth:`housekeeping` has anything to do now (a snapshot to consider, the worker to check)."""
+        if self._replaying:
+            return False
+        if self._pending_housekeeping:
+            return True
+        return self._worker is not None and time.perf_counter() - self._last_worker_check >= WORKER_CHECK_INTERVAL_S
+
     def housekeeping(self) -> None:
         """Periodic snapshot after updates; refinement results and triggers (cheap to call when idle too)."""
         if self._replaying:
@@ -714,7 +724,9 @@ class Backend:
         if self._pending_housekeeping:
             self._pending_housekeeping = False
             every = self.cfg.storage.snapshot_every_updates
-            if self.session is not None and every > 0 and self.stats.updates % every == 0:
+            # Counted, not a modulo: the service may run housekeeping only every so many updates.
+            if self.session is not None and every > 0 and self.stats.updates - self._snapshot_updates >= every:
+                self._snapshot_updates = self.stats.updates
                 self.write_snapshot()
         now = time.perf_counter()
         if self._worker is None or now - self._last_worker_check < WORKER_CHECK_INTERVAL_S:

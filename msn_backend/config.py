@@ -157,7 +157,7 @@ class ZenohConfig:
     gossip_scouting: bool = doc(False, "Zenoh gossip scouting; must stay off on shared machines.")
     moved_poses_max_delay_s: float = doc(
         1.0,
-        "New poses are published at once; poses that moved wait while input keeps coming, at most this long.",
+        "New poses go out at once; moved poses and housekeeping wait while input keeps coming, at most this long.",
     )
 
 

@@ -42,10 +42,16 @@ log = logging.getLogger(__name__)
 MAX_BATCH = 256
 POLL_S = 0.0005
 LINGER_S = 0.0005
+"""A burst (keyframe, odometry, loops) is taken as one update while its messages come at most this far apart..."""
+MAX_LINGER_S = 0.005
+"""...for at most this long (a burst split in two made the next pose wait behind a loop-only update)."""
 CHANNEL = 100_000
-MOVED_LINGER_S = 0.002
-"""After an update, how long input may pre-empt publishing what else moved: a front-end answers its new pose
-with the next one, and that should not wait behind a map-sized PoseUpdate."""
+CHORES_LINGER_S = 0.002
+"""After an update, how long input may pre-empt the chores (housekeeping, publishing what else moved): a
+front-end answers its new pose with the next one, and that should not wait behind a map-sized PoseUpdate or a
+snapshot."""
+CHORES_POLL_S = 0.0001
+"""Polling while it waits, finer than ``POLL_S``: the next pose's wait starts here."""
 
 
 class GraphNode:
@@ -59,8 +65,9 @@ class GraphNode:
         self._acked: dict[str, int] = {}
         self._published_version = 0  # graph version of the last full PoseUpdate (after --resume: all poses once)
         self._fresh: tuple[int, set[int]] = (0, set())  # (version, keys) of the last new-poses publish
-        self._moved_at = 0.0
-        self._stash: list = []  # samples taken while deciding whether to publish what moved
+        self._moved_at = 0.0  # when what moved was last published
+        self._housekept_at = 0.0  # when the backend's housekeeping last ran
+        self._stash: list = []  # samples taken while deciding whether to do the chores
         self._started = time.time()
         self.backend.on_event = self._publish_event
         self._session = session
@@ -110,20 +117,25 @@ class GraphNode:
     def _step(self, inbound, queries_state, queries_graph, alive, samples_only: bool = False) -> bool:
         samples, self._stash = self._stash, []
         samples += self._drain(inbound, MAX_BATCH - len(samples))
-        if samples and len(samples) < MAX_BATCH:
-            # A front-end sends a pose as a burst (keyframe, odometry, loops): linger a moment so one update
-            # takes the whole burst instead of splitting it over two iSAM2 updates.
+        # A front-end sends a pose as a burst (keyframe, odometry, loops): linger while it keeps coming, so one
+        # update takes the whole burst instead of splitting it over two iSAM2 updates.
+        deadline = time.monotonic() + MAX_LINGER_S
+        while samples and len(samples) < MAX_BATCH and time.monotonic() < deadline:
             time.sleep(LINGER_S)
-            samples += self._drain(inbound, MAX_BATCH - len(samples))
+            more = self._drain(inbound, MAX_BATCH - len(samples))
+            if not more:
+                break
+            samples += more
         for s in samples:
             self._ingest(s)
         if samples:
             result = self.backend.commit(housekeeping=False)
             if result is not None:
                 self._publish_new(result.new_keys)
-        self.backend.housekeeping()  # after publishing, and also when idle (refinement results, triggers)
-        if not samples_only and self._moved_due(inbound):
-            self._publish_poses()  # what moved: loop closures, applied refinements
+        if samples_only:
+            self.backend.housekeeping()
+        else:
+            self._chores(inbound, idle=not samples)
         self._publish_acks()
         if self.rerun is not None:  # throttled: most calls return at once
             self.rerun.update(self.backend, self._published_version)
@@ -207,17 +219,46 @@ class GraphNode:
         self._publish_anchors(version, keys)
         self._publish_pose_rows(version, keys)
 
-    def _moved_due(self, inbound) -> bool:
-        """Whether to publish what moved now, or first serve input that is waiting or about to arrive."""
-        if self.backend.core.version == self._published_version:
-            return False
-        if time.monotonic() - self._moved_at >= self.cfg.zenoh.moved_poses_max_delay_s:
-            return True
-        deadline = time.monotonic() + MOVED_LINGER_S
+    def _chores(self, inbound, idle: bool) -> None:
+        """Housekeeping (snapshots, refinement results and triggers) and publishing what else moved (loop
+        closures, applied refinements), after the new poses are out.
+
+        They wait while input keeps coming (it is served first), up to ``zenoh.moved_poses_max_delay_s``; an
+        overdue one then runs, one per step, so that no message waits behind both."""
+        housekeeping = self.backend.housekeeping_due()
+        moved = self.backend.core.version != self._published_version
+        if not (housekeeping or moved):
+            return
+        now = time.monotonic()
+        cap = self.cfg.zenoh.moved_poses_max_delay_s
+        overdue = [
+            (since, chore)
+            for since, chore, due in (
+                (self._housekept_at, self._housekeeping, housekeeping),
+                (self._moved_at, self._publish_poses, moved),
+            )
+            if due and now - since >= cap
+        ]
+        if not idle and overdue:
+            min(overdue, key=lambda o: o[0])[1]()
+            return
+        if not idle and not self._input_pauses(inbound):
+            return
+        if housekeeping:
+            self._housekeeping()
+        self._publish_poses()
+
+    def _housekeeping(self) -> None:
+        self._housekept_at = time.monotonic()
+        self.backend.housekeeping()
+
+    def _input_pauses(self, inbound) -> bool:
+        """Whether no input arrives within ``CHORES_LINGER_S`` (what does arrive is kept for the next step)."""
+        deadline = time.monotonic() + CHORES_LINGER_S
         while (s := inbound.try_recv()) is None:
             if time.monotonic() >= deadline:
                 return True
-            time.sleep(POLL_S)
+            time.sleep(CHORES_POLL_S)
         self._stash.append(s)
         return False
 
@@ -244,7 +285,7 @@ class GraphNode:
             return
         poses = np.asarray(keys, dtype=np.uint64)[is_pose]
         core = self.backend.core
-        if 8 * len(poses) < len(core.keys()):  # a few poses: ask iSAM2 for just those
+        if 8 * len(poses) < core.num_keys:  # a few poses: ask iSAM2 for just those
             rows = np.array([array_from_pose3(core.pose(int(k))) for k in poses])
         else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
             all_keys, all_rows = pose_rows(core.estimate())

@@ -126,6 +126,11 @@ class GraphCore:
     def keys(self) -> list[int]:
         return [int(k) for k in self._keys]
 
+    @property
+    def num_keys(self) -> int:
+        """How many variables the graph has (without building :meth:`keys`' list: 0.25 ms at 2500)."""
+        return int(self._nkeys)
+
     def error(self, values: gtsam.Values | None = None) -> float:
         """GTSAM error (0.5 * sum of squared whitened residuals, robust loss where set) of the active graph."""
         # iSAM2's own factor graph holds exactly the active records (removed slots are null and skipped).

@@ -1,3 +1,5 @@
+import dataclasses
+
 import msgspec
 import numpy as np
 import pytest
@@ -113,6 +115,26 @@ def test_session_directory(cfg, tmp_path):
     np.testing.assert_allclose(traj.positions_xyz[-1], est.atPose3(b.keys.pose("robot", 8)).translation(), atol=1e-6)
     with pytest.raises(Exception, match="not empty"):
         Backend.create(cfg, run)
+
+
+def test_periodic_snapshots_come_when_housekeeping_runs_only_now_and_then(cfg, tmp_path):
+    """serve defers housekeeping while input keeps coming: the snapshot cadence must not depend on running it
+    after the very update whose count is a multiple of ``snapshot_every_updates``."""
+    storage = dataclasses.replace(cfg.storage, snapshot_every_updates=4, snapshots_kept=100)
+    b = Backend.create(dataclasses.replace(cfg, storage=storage), tmp_path / "run", workers=False)
+    b.submit(kf(0, 0))
+    b.commit(housekeeping=False)
+    for i in range(1, 16):
+        b.submit(kf(2 * i - 1, i, x=float(i)))
+        b.submit(odo(2 * i, i - 1, i))
+        b.commit(housekeeping=False)
+        if i % 3 == 0:
+            b.housekeeping()
+    assert b.stats.updates == 16  # housekeeping ran after updates 4, 7, 10, 13 and 16
+    # Every housekeeping at least 4 updates after the last snapshot writes one: at 4, 10 and 16 (a modulo
+    # would have caught 4 and 16 only).
+    assert len(b.session.snapshots()) == 3
+    b.close()
 
 
 def test_wire_roundtrip_into_backend(cfg):
