@@ -9,6 +9,7 @@ forensics and cut off; everything before it is kept.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
@@ -124,8 +125,8 @@ signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts it down: EOF on
 fd, pending = int(sys.argv[1]), b""
 while True:
     data = os.read(0, 65536)
-    if not data:
-        break
+    if not data:  # no interpreter teardown: the journal's close waits for this exit (7 ms with it)
+        os._exit(0)
     pending += data
     whole = len(pending) // 8 * 8
     if whole:
@@ -184,6 +185,11 @@ class _SyncHelper:
         if whole:
             self.done = max(self.done, int.from_bytes(data[whole - 8 : whole], "little"))
         return self.done
+
+    def shutdown(self) -> None:
+        """EOF on its requests: it exits while the journal does its own last sync; :meth:`close` reaps it."""
+        with contextlib.suppress(OSError):
+            self._proc.stdin.close()
 
     def close(self) -> None:
         self._finalizer()
@@ -314,11 +320,13 @@ class Journal:
         self.sync()  # no helper (it died): sync here rather than never
 
     def close(self) -> None:
+        helper, self._helper = self._helper, None  # the last sync is this process's own
+        if helper is not None:
+            helper.shutdown()  # it exits meanwhile, so reaping it below does not wait
         if self._fd >= 0:
             self.sync()
-        if self._helper is not None:
-            self._helper.close()
-            self._helper = None
+        if helper is not None:
+            helper.close()
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
