@@ -162,7 +162,7 @@ class Mapper:
         self._optimizer: torch.optim.Optimizer | None = None
         self._generator = torch.Generator().manual_seed(seed)
         self._seed = seed
-        self._version = 0  # bumped whenever keyframes or poses change, so the stacked batch source is rebuilt
+        self._version = 0  # bumped whenever keyframes or poses change, so the training set is brought up to date
         self._source_key: tuple | None = None
         self._training: TrainingSet | None = None
         self._teacher_key: tuple | None = None
