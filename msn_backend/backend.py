@@ -713,9 +713,10 @@ class Backend:
         """Whether :meth:`housekeeping` has anything to do now (a snapshot to consider, the worker to check)."""
         if self._replaying:
             return False
-        if self._pending_housekeeping:
-            return True
-        return self._worker is not None and time.perf_counter() - self._last_worker_check >= WORKER_CHECK_INTERVAL_S
+        return self._pending_housekeeping or self._worker_check_due(time.perf_counter())
+
+    def _worker_check_due(self, now: float) -> bool:
+        return self._worker is not None and now - self._last_worker_check >= WORKER_CHECK_INTERVAL_S
 
     def housekeeping(self) -> None:
         """Periodic snapshot after updates; refinement results and triggers (cheap to call when idle too)."""
@@ -729,7 +730,7 @@ class Backend:
                 self._snapshot_updates = self.stats.updates
                 self.write_snapshot()
         now = time.perf_counter()
-        if self._worker is None or now - self._last_worker_check < WORKER_CHECK_INTERVAL_S:
+        if not self._worker_check_due(now):
             return
         self._last_worker_check = now
         try:
