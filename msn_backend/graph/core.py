@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import re
 import time
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -25,6 +26,16 @@ log = logging.getLogger(__name__)
 
 _INDETERMINANT_RE = re.compile(r"near variable\s*\n?\s*(\d+)")
 MAX_RECOVERIES_PER_UPDATE = 8
+MARGINAL_MAX_NEW_KEYS = 4
+"""Up to this many new keys per update, each one's estimate comes from its marginal. A backlog batch adds a
+chain of keys reaching deep below the root, and one back-substitution serves them all for less (parking-garage:
+marginals cost a third of the back-substitutions at 2 keys per update, as much at 8, three times as much at 32)."""
+_NO_PARENTS = gtsam.VectorValues()
+RECENT_KEYS = 10
+"""A rebuild orders the keys the last updates added last, as iSAM2's incremental ordering does: the next poses
+attach to them, and with them at the root an update re-eliminates only the top of the tree. (sphere2500 rebuilt
+at 1500, 1800 and 2100 poses: the next 300 updates took 3.1, 2.9 and 5.1 s; with a plain COLAMD ordering 3.7,
+5.1 and 9.0 s; without the rebuild 5.5, 6.3 and 6.9 s. Any count from 6 to 16 gained, in no clear order.)"""
 
 
 class GraphCoreError(RuntimeError):
@@ -41,6 +52,8 @@ class UpdateResult:
     """Keys near which an indeterminant system was damped during this update."""
     new_keys: list[int] = field(default_factory=list)
     """Keys that entered the graph with this update."""
+    reeliminated: int = 0
+    """Variables iSAM2 re-eliminated (what an update costs, roughly)."""
 
 
 @dataclass
@@ -83,12 +96,17 @@ class GraphCore:
         # new keys costs amortized O(1) per key, not a copy of every key per update.
         self._key_buf = np.zeros(64, dtype=np.uint64)
         self._nkeys = 0
+        self._recent: deque[int] = deque(maxlen=RECENT_KEYS)  # the keys the last updates added, oldest first
         # Keys and iSAM2 delta at the previous changes() call: one vector diff finds what moved since, so
         # updates nobody publishes cost nothing, and a burst of updates costs one diff.
         self._mark_keys = np.zeros(0, dtype=np.uint64)
         self._mark_delta = np.zeros((0, 6))
         self._rebuilt_since_mark = False
         self._next_damping_id = -1  # damping records use negative ids, apart from input records
+        # Keys the last update added, at their linearization point: iSAM2 never relinearizes a key in the update
+        # that adds it. Their estimate is that point retracted by the mean of their marginal, which the Bayes
+        # tree gives from the cliques near its root (the new keys sit there), not from a back-substitution.
+        self._fresh: dict[int, gtsam.Pose3] = {}
         self.removed: list[FactorRecord] = []
         self.recoveries = 0
 
@@ -103,7 +121,17 @@ class GraphCore:
         return self._isam.valueExists(key)
 
     def pose(self, key: int) -> gtsam.Pose3:
-        return self._isam.calculateEstimatePose3(key)
+        """The estimate of one pose.
+
+        For a key the last update added, the exact solution from its marginal (0.05 ms). Any other key pays
+        iSAM2's back-substitution of every clique the updates since the last one touched; a stream that only
+        asks for its newest pose (to initialize the next one, to publish it) leaves that work to the
+        relinearization steps, which do it once for ten updates.
+        """
+        theta = self._fresh.get(key) if len(self._fresh) <= MARGINAL_MAX_NEW_KEYS else None
+        if theta is None:
+            return self._isam.calculateEstimatePose3(key)
+        return theta.retract(self._isam.marginalFactor(key).solve(_NO_PARENTS).at(key))
 
     def marginal_covariance(self, key: int) -> np.ndarray:
         """6x6 marginal covariance of a pose in its tangent space ([rot, trans]), from iSAM2's Bayes tree."""
@@ -163,6 +191,8 @@ class GraphCore:
             values.insert(k, T)
         slots_to_remove = [self._slot[rid] for rid in remove]
         recoveries: list[int] = []
+        reeliminated = 0
+        self._fresh = {}
         try:
             result = self._isam.update(graph, values, slots_to_remove)
         except RuntimeError as exc:
@@ -179,6 +209,8 @@ class GraphCore:
                 self._records[r.id] = r
                 self._slot[r.id] = slot
             self._drop(remove)
+            self._fresh = new_values
+            reeliminated = result.getVariablesReeliminated()
         self._add_keys(new_values)
         self.version += 1
         return UpdateResult(
@@ -188,6 +220,7 @@ class GraphCore:
             duration_s=time.perf_counter() - t0,
             recoveries=recoveries,
             new_keys=sorted(new_values),
+            reeliminated=reeliminated,
         )
 
     def iterate(self, iterations: int = 1) -> None:
@@ -195,6 +228,7 @@ class GraphCore:
         closing a long drift, one iSAM2 update leaves the estimate short of the optimum)."""
         params = gtsam.ISAM2UpdateParams()
         params.force_relinearize = True
+        self._fresh = {}
         for _ in range(iterations):
             self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
         self.version += 1
@@ -213,8 +247,15 @@ class GraphCore:
         used = gtsam.Values()
         for k in sorted({k for r in ordered for k in r.keys}):
             used.insert(k, seed.atPose3(k))
+        last = gtsam.KeyGroupMap()
+        for k in self._recent:
+            if used.exists(k):
+                last.insert2(k, 1)
+        params = gtsam.ISAM2UpdateParams()
+        params.constrainedKeys = last
         isam = gtsam.ISAM2(isam2_params(self.cfg))
-        result = isam.update(graph, used)
+        self._fresh = {}
+        result = isam.update(graph, used, params)
         self._isam = isam
         self._rebuilt_since_mark = True
         self._slot = {r.id: s for r, s in zip(ordered, result.getNewFactorsIndices(), strict=True)}
@@ -304,6 +345,7 @@ class GraphCore:
     def _add_keys(self, new_values: dict[int, gtsam.Pose3]) -> None:
         if not new_values:
             return
+        self._recent.extend(sorted(new_values))
         added = np.array(sorted(new_values), dtype=np.uint64)
         n = self._nkeys
         if n == 0 or added[0] > self._key_buf[n - 1]:  # the common case: ids grow

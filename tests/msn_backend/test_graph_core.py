@@ -56,6 +56,47 @@ def test_changes_cover_every_moved_estimate(cfg, poll_every):
         before = core.estimate()
 
 
+def test_estimate_of_a_new_pose_from_its_marginal_equals_back_substitution(cfg):
+    """``pose`` of a key the last update added skips iSAM2's back-substitution: it must agree with it also after
+    loops that move the new pose, relinearization steps, extra iterations and rebuilds, which all move the
+    linearization point it starts from."""
+    recs, values = chain_records(40)
+    core = GraphCore(cfg.graph)
+    core.update(recs[:2], {0: values[0], 1: values[1]})
+    for i in range(2, 40):
+        new = [recs[i]]
+        loop = i % 5 == 0
+        if loop:  # pulls the new pose by metres: its marginal mean is far from zero
+            wrong = gtsam.Pose3(gtsam.Rot3.Yaw(0.3), np.array([2.0, -1.0, 0.0])).compose(values[i].between(values[0]))
+            new.append(between_record(100 + i, FactorKind.LOOP, i, 0, msg_from_pose3(wrong), COV))
+        core.update(new, {i: core.pose(i - 1).compose(values[i - 1].between(values[i]))})
+        if loop and i % 10 == 0:
+            core.iterate()
+        elif loop:
+            core.rebuild()
+        exact = core.estimate()
+        assert core.pose(i).equals(exact.atPose3(i), 1e-9), f"update {i}"
+        assert core.pose(i - 1).equals(exact.atPose3(i - 1), 1e-9)
+
+
+def test_a_rebuild_keeps_the_newest_keys_at_the_root(cfg):
+    """After a rebuild (a refinement, a recovery), the next pose attaches to the newest one: an update should
+    re-eliminate the top of the tree only, as it would have before the rebuild, not a path through the map."""
+    n = 300
+    recs, values = chain_records(n + 1)
+    rng = np.random.default_rng(0)
+    loops = []
+    for i in range(40, n, 10):  # loops to older poses make the tree bushy
+        j = int(rng.integers(0, i - 20))
+        T = values[i].between(values[j])
+        loops.append(between_record(1000 + i, FactorKind.LOOP, i, j, msg_from_pose3(T), COV))
+    core = GraphCore(cfg.graph)
+    core.update(recs[:n] + loops, {k: values[k] for k in range(n)})
+    core.rebuild()
+    result = core.update([recs[n]], {n: core.pose(n - 1).compose(values[n - 1].between(values[n]))})
+    assert 0 < result.reeliminated <= 12, result.reeliminated
+
+
 def test_changes_after_reseed_report_what_moved(cfg):
     recs, values = chain_records(10)
     core = GraphCore(cfg.graph)
