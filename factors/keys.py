@@ -67,7 +67,12 @@ class KeyScheme:
         return chr(sym.chr()), robot, sym.index()
 
     def split(self, keys) -> tuple[np.ndarray, list[str], np.ndarray]:
-        """Vectorized :meth:`decode` of many keys: (kind characters, robot names, indices).
+        """Vectorized :meth:`decode` of many keys: (kind characters, robot names, indices)."""
+        kinds, labels, indices = self.split_codes(keys)
+        return kinds, [self._robot_of.get(chr(c), "") for c in labels.tolist()], indices
+
+    def split_codes(self, keys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(kind characters, robot label characters, indices) as arrays; :meth:`robot_of_code` names a label.
 
         ``LabeledSymbol`` packs the kind character in the top 8 bits, the robot label in the next 8 and the
         index in the low 48.
@@ -75,8 +80,10 @@ class KeyScheme:
         k = np.asarray(keys, dtype=np.uint64)
         kinds = (k >> np.uint64(56)).astype(np.uint8)
         labels = ((k >> np.uint64(48)) & np.uint64(0xFF)).astype(np.uint8)
-        robots = [self._robot_of.get(chr(c), "") for c in labels.tolist()]
-        return kinds, robots, (k & np.uint64(MAX_INDEX)).astype(np.int64)
+        return kinds, labels, (k & np.uint64(MAX_INDEX)).astype(np.int64)
+
+    def robot_of_code(self, label: int) -> str:
+        return self._robot_of.get(chr(label), "")
 
     def describe(self, key: int) -> str:
         """Human-readable key, e.g. ``x:robot1:42``."""

@@ -196,6 +196,10 @@ class Backend:
         self._closed = False
         self._pending_housekeeping = False
         self._snapshot_updates = 0  # stats.updates at the last periodic snapshot
+        self.uncommitted = 0
+        """Messages accepted since the last commit..."""
+        self.uncommitted_keyframes = 0
+        """...and how many of them were keyframes (the rest only relate poses the graph has)."""
 
     # -- lifecycle ----------------------------------------------------------------------------------------
 
@@ -369,6 +373,8 @@ class Backend:
         self._next_record_id += len(records)
         self._propose_loops(msg, keyframe)
         self.stats.messages += 1
+        self.uncommitted += 1
+        self.uncommitted_keyframes += isinstance(msg, Keyframe)
         return SubmitStatus.ACCEPTED
 
     # -- loop closure -------------------------------------------------------------------------------------
@@ -645,6 +651,7 @@ class Backend:
         (snapshots, starting and applying refinements), so no output waits for them.
         """
         t0 = time.perf_counter()
+        self.uncommitted = self.uncommitted_keyframes = 0
         journaling = self.journal is not None and not self._replaying
         if journaling:  # group commit: the disk works while iSAM2 does
             self.journal.sync_async()

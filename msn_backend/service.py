@@ -45,6 +45,10 @@ LINGER_S = 0.0005
 """A burst (keyframe, odometry, loops) is taken as one update while its messages come at most this far apart..."""
 MAX_LINGER_S = 0.005
 """...for at most this long (a burst split in two made the next pose wait behind a loop-only update)."""
+HOLD_S = 0.005
+"""Measurements between poses the graph has (the tail of a burst that came apart, a loop detector's loops) wait
+this long for the next keyframe, so that one iSAM2 update takes both: alone, they cost an update of their own
+that the next pose waits behind (15-36 ms on sphere2500, 10-30 times per closed-loop run)."""
 CHANNEL = 100_000
 CHORES_LINGER_S = 0.002
 """After an update, how long input may pre-empt the chores (housekeeping, publishing what else moved): a
@@ -68,6 +72,7 @@ class GraphNode:
         self._moved_at = 0.0  # when what moved was last published
         self._housekept_at = 0.0  # when the backend's housekeeping last ran
         self._stash: list = []  # samples taken while deciding whether to do the chores
+        self._held_since: float | None = None  # when uncommitted measurements began to wait for a keyframe
         self._started = time.time()
         self.backend.on_event = self._publish_event
         self._session = session
@@ -128,7 +133,7 @@ class GraphNode:
             samples += more
         for s in samples:
             self._ingest(s)
-        if samples:
+        if self._commit_due(bool(samples), final=samples_only):
             result = self.backend.commit(housekeeping=False)
             if result is not None:
                 self._publish_new(result.new_keys)
@@ -139,7 +144,7 @@ class GraphNode:
         self._publish_acks()
         if self.rerun is not None:  # throttled: most calls return at once
             self.rerun.update(self.backend, self._published_version)
-        busy = bool(samples or self._stash)
+        busy = bool(samples or self._stash)  # holding, it polls like an idle loop
         if samples_only:
             return busy
         while (q := queries_state.try_recv()) is not None:
@@ -161,6 +166,22 @@ class GraphNode:
             )
             busy = True
         return busy
+
+    def _commit_due(self, got_samples: bool, final: bool) -> bool:
+        """Commit what came, unless it only relates known poses and may wait (``HOLD_S``) for a keyframe."""
+        b = self.backend
+        if not (got_samples or self._held_since is not None):
+            return False
+        now = time.monotonic()
+        if final or b.uncommitted_keyframes or not b.uncommitted:
+            self._held_since = None
+            return True
+        if self._held_since is None:
+            self._held_since = now
+        if now - self._held_since < HOLD_S:
+            return False
+        self._held_since = None
+        return True
 
     @staticmethod
     def _drain(inbound, limit: int = MAX_BATCH) -> list:
@@ -215,9 +236,7 @@ class GraphNode:
         else moved follows in :meth:`_publish_poses`, which need not find out before these go."""
         version = self.backend.core.version
         self._fresh = (version, set(keys))
-        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
-        self._publish_anchors(version, keys)
-        self._publish_pose_rows(version, keys)
+        self._publish_keys(version, keys)
 
     def _chores(self, inbound, idle: bool) -> None:
         """Housekeeping (snapshots, refinement results and triggers) and publishing what else moved (loop
@@ -275,40 +294,41 @@ class GraphNode:
         if fresh_version != changes.version:  # a later version (an applied refinement) may have moved them
             fresh = set()
         keys = changes.moved + [k for k in changes.new if k not in fresh]
-        self._publish_anchors(changes.version, keys)
-        self._publish_pose_rows(changes.version, keys)
+        self._publish_keys(changes.version, keys)
 
-    def _publish_pose_rows(self, version: int, keys: list[int]) -> None:
-        kinds, robots, indices = self.backend.keys.split(keys)
-        is_pose = kinds == ord(POSE_CHR)
-        if not is_pose.any():
-            return
-        poses = np.asarray(keys, dtype=np.uint64)[is_pose]
+    def _publish_keys(self, version: int, keys: list[int]) -> None:
+        """The estimates of ``keys``, as SubmapAnchors and PoseUpdates per robot (numpy all through: after a loop
+        closure ``keys`` is the whole map)."""
+        kinds, labels, indices = self.backend.keys.split_codes(keys)
+        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
+        submap = kinds == ord(SUBMAP_CHR)
+        if submap.any():
+            self._publish_anchors(version, labels[submap], indices[submap])
+        pose = kinds == ord(POSE_CHR)
+        if pose.any():
+            self._publish_pose_rows(version, np.asarray(keys, dtype=np.uint64)[pose], labels[pose], indices[pose])
+
+    def _publish_pose_rows(self, version: int, keys: np.ndarray, labels: np.ndarray, indices: np.ndarray) -> None:
         core = self.backend.core
-        if 8 * len(poses) < core.num_keys:  # a few poses: ask iSAM2 for just those
-            rows = np.array([array_from_pose3(core.pose(int(k))) for k in poses])
+        if 8 * len(keys) < core.num_keys:  # a few poses: ask iSAM2 for just those
+            rows = np.array([array_from_pose3(core.pose(int(k))) for k in keys])
         else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
             all_keys, all_rows = pose_rows(core.estimate())
-            rows = all_rows[np.searchsorted(np.asarray(all_keys, dtype=np.uint64), poses)]
-        robots = [r for r, p in zip(robots, is_pose, strict=True) if p]
-        indices = indices[is_pose]
-        for robot in sorted(set(robots)):
-            mine = np.array([r == robot for r in robots])
+            rows = all_rows[np.searchsorted(np.asarray(all_keys, dtype=np.uint64), keys)]
+        for label in np.unique(labels).tolist():
+            mine = labels == label
+            robot = self.backend.keys.robot_of_code(label)
             msg = PoseUpdate(
                 graph_version=version, robot=robot, ids=indices[mine].tolist(), poses=Array.from_numpy(rows[mine])
             )
             self._put(self.keys.out(robot, "poses"), msg)
 
-    def _publish_anchors(self, version: int, keys: list[int]) -> None:
-        kinds, robots, indices = self.backend.keys.split(keys)
-        by_robot: dict[str, list[int]] = {}
-        for kind, robot, index in zip(kinds, robots, indices, strict=True):
-            if kind == ord(SUBMAP_CHR):
-                by_robot.setdefault(robot, []).append(int(index))
-        core, anchors = self.backend.core, self.backend.submap_anchors
-        for robot, ids in sorted(by_robot.items()):
-            ids.sort()
-            poses = [msg_from_pose3(core.pose(self.backend.keys.submap(robot, i))) for i in ids]
+    def _publish_anchors(self, version: int, labels: np.ndarray, indices: np.ndarray) -> None:
+        core, anchors, scheme = self.backend.core, self.backend.submap_anchors, self.backend.keys
+        for label in np.unique(labels).tolist():
+            robot = scheme.robot_of_code(label)
+            ids = np.sort(indices[labels == label]).tolist()
+            poses = [msg_from_pose3(core.pose(scheme.submap(robot, i))) for i in ids]
             anchor_ids = [anchors[(robot, i)] for i in ids]
             msg = SubmapAnchors(
                 graph_version=version, robot=robot, submap_ids=ids, T_world_submap=poses, anchor_ids=anchor_ids

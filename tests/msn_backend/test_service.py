@@ -45,6 +45,42 @@ def send_all(client, batches):
             client.send(m)
 
 
+def test_measurements_between_known_poses_wait_briefly_for_the_next_keyframe(cfg):
+    """The tail of a burst that came apart (loops of a pose already in the graph) goes into one update with the
+    next pose rather than an update of its own, but never waits long for it."""
+    from msn_backend.backend import Backend
+    from msn_backend.service import HOLD_S, GraphNode
+
+    backend = Backend.create(cfg, None, workers=False)
+    node = GraphNode(cfg, backend, session=None)
+    batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    k = next(i for i, b in enumerate(batches) if len(b) > 2)
+
+    def submit(*msgs) -> None:
+        for m in msgs:
+            backend.submit(m)
+
+    submit(*(m for batch in batches[:k] for m in batch), *batches[k][:2])  # ... up to pose k without its loops
+    assert node._commit_due(True, final=False)  # keyframes among them: at once
+    backend.commit()
+    submit(*batches[k][2:])  # pose k's loops, apart from it
+    assert not node._commit_due(True, final=False)
+    assert not node._commit_due(False, final=False)
+    submit(*batches[k + 1])  # the next pose: one update for both
+    assert node._commit_due(True, final=False)
+    backend.commit()
+    submit(*batches[k][2:])  # re-sent: duplicates, nothing to hold
+    assert node._commit_due(True, final=False)
+    # A loop with no keyframe after it waits at most HOLD_S, and not at all on shutdown.
+    submit(msgspec.structs.replace(batches[k][2], seq=10**6))
+    assert not node._commit_due(True, final=False)
+    time.sleep(HOLD_S * 1.5)
+    assert node._commit_due(False, final=False)
+    backend.commit()
+    submit(msgspec.structs.replace(batches[k][2], seq=10**6 + 1))
+    assert node._commit_due(True, final=True)
+
+
 def test_stream_end_to_end(backend_process, tmp_path):
     backend = backend_process()
     batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
