@@ -144,7 +144,7 @@ class GraphNode:
         self._publish_acks()
         if self.rerun is not None:  # throttled: most calls return at once
             self.rerun.update(self.backend, self._published_version)
-        busy = bool(samples or self._stash)  # holding, it polls like an idle loop
+        busy = bool(samples or self._stash)  # while measurements are held, the loop polls as when idle
         if samples_only:
             return busy
         while (q := queries_state.try_recv()) is not None:
@@ -172,10 +172,10 @@ class GraphNode:
         b = self.backend
         if not (got_samples or self._held_since is not None):
             return False
-        now = time.monotonic()
         if final or b.uncommitted_keyframes or not b.uncommitted:
             self._held_since = None
             return True
+        now = time.monotonic()
         if self._held_since is None:
             self._held_since = now
         if now - self._held_since < HOLD_S:
