@@ -13,6 +13,8 @@ graph:
     factorization: CHOLESKY
     # Back-substitution stops below this change (GTSAM default).
     wildfire_threshold: 0.001
+    # Rebuild with a fresh ordering once updates re-eliminated this many times the graph's keys more than just after the last rebuild; 0 never.
+    reorder_factor: 20.0
   # Sigma (rad) of the prior that fixes the first pose of the first robot.
   prior_sigma_rot: 1.0e-06
   # Sigma (m) of the prior that fixes the first pose of the first robot.

@@ -926,6 +926,7 @@ class Backend:
             "rejected": self.stats.rejected,
             "waiting_records": len(self._waiting),
             "recoveries": self.core.recoveries,
+            "reorders": self.core.reorders,
             "refinements_started": self.stats.refinements_started,
             "refinements_applied": self.stats.refinements_applied,
             "p50_update_ms": pct(50),

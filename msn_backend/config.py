@@ -52,6 +52,11 @@ class ISAM2Config:
     relinearize_skip: int = doc(10, "Check relinearization every this many updates (GTSAM default).")
     factorization: Factorization = doc(Factorization.CHOLESKY, "Linear solver inside iSAM2: CHOLESKY or QR.")
     wildfire_threshold: float = doc(0.001, "Back-substitution stops below this change (GTSAM default).")
+    reorder_factor: float = doc(
+        20.0,
+        "Rebuild with a fresh ordering once updates re-eliminated this many times the graph's keys more than just"
+        " after the last rebuild; 0 never.",
+    )
 
 
 @dataclass

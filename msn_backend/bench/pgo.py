@@ -227,6 +227,7 @@ def run(
         refinements=summary["refinements_applied"],
         refinements_started=summary["refinements_started"],
         recoveries=summary["recoveries"],
+        reorders=summary["reorders"],
         loop_kernel=cfg.graph.loop_kernel.value,
     )
     if repeat > 1:

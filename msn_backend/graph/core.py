@@ -36,6 +36,8 @@ RECENT_KEYS = 10
 attach to them, and with them at the root an update re-eliminates only the top of the tree. (sphere2500 rebuilt
 at 1500, 1800 and 2100 poses: the next 300 updates took 3.1, 2.9 and 5.1 s; with a plain COLAMD ordering 3.7,
 5.1 and 9.0 s; without the rebuild 5.5, 6.3 and 6.9 s. Any count from 6 to 16 gained, in no clear order.)"""
+REORDER_BASELINE_UPDATES = 20
+"""Updates after a rebuild whose mean count of re-eliminated variables is the baseline for the reorder rule."""
 
 
 class GraphCoreError(RuntimeError):
@@ -107,6 +109,10 @@ class GraphCore:
         # that adds it. Their estimate is that point retracted by the mean of their marginal, which the Bayes
         # tree gives from the cliques near its root (the new keys sit there), not from a back-substitution.
         self._fresh: dict[int, gtsam.Pose3] = {}
+        # The reorder rule (see _reorder_due): re-eliminations right after the last rebuild, and the excess since.
+        self._baseline: list[int] = []
+        self._excess = 0.0
+        self.reorders = 0
         self.removed: list[FactorRecord] = []
         self.recoveries = 0
 
@@ -212,6 +218,9 @@ class GraphCore:
             self._fresh = new_values
             reeliminated = result.getVariablesReeliminated()
         self._add_keys(new_values)
+        if self._reorder_due(reeliminated):
+            self.rebuild()
+            self.reorders += 1
         self.version += 1
         return UpdateResult(
             version=self.version,
@@ -255,6 +264,7 @@ class GraphCore:
         params.constrainedKeys = last
         isam = gtsam.ISAM2(isam2_params(self.cfg))
         self._fresh = {}
+        self._baseline, self._excess = [], 0.0
         result = isam.update(graph, used, params)
         self._isam = isam
         self._rebuilt_since_mark = True
@@ -286,6 +296,26 @@ class GraphCore:
         )
 
     # -- internals ----------------------------------------------------------------------------------------
+
+    def _reorder_due(self, reeliminated: int) -> bool:
+        """Whether the Bayes tree has drifted far enough from a good ordering to pay for a rebuild.
+
+        iSAM2 reorders only the part of the tree an update touches; over a long run with loops the rest of the
+        ordering goes stale and updates re-eliminate more and more. A rebuild costs about one elimination of every
+        key, so it is due once updates have re-eliminated ``reorder_factor`` times the keys more than they did just
+        after the last one. Where a rebuild does not help, the next baseline is as high and rebuilds stop. The
+        rule counts variables, not seconds, so a journal replay rebuilds at the same updates. (sphere2500: 4
+        rebuilds, the stream 31.4 -> 21.3 s, update p99 39.6 -> 30.8 ms; parking-garage: 1 rebuild of 0.03 s;
+        smallGrid3D: none.)
+        """
+        factor = self.cfg.isam2.reorder_factor
+        if factor <= 0:
+            return False
+        if len(self._baseline) < REORDER_BASELINE_UPDATES:
+            self._baseline.append(reeliminated)
+            return False
+        self._excess += max(0.0, reeliminated - sum(self._baseline) / len(self._baseline))
+        return self._excess >= factor * self._nkeys
 
     def _estimate_with(self, new_values: dict[int, gtsam.Pose3]) -> gtsam.Values:
         est = self.estimate()

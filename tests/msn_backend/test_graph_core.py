@@ -97,6 +97,20 @@ def test_a_rebuild_keeps_the_newest_keys_at_the_root(cfg):
     assert 0 < result.reeliminated <= 12, result.reeliminated
 
 
+def test_reorders_change_the_ordering_not_the_solution(cfg):
+    path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    errors, reorders = [], []
+    for factor in (0.0, 0.5):
+        cfg.graph.isam2.reorder_factor = factor
+        backend = Backend.create(cfg, None, workers=False)
+        feed(backend, encoded_stream(path, cfg))
+        errors.append(backend.core.error())
+        reorders.append(backend.core.reorders)
+    assert reorders[0] == 0 and reorders[1] >= 3
+    # A rebuild relinearizes everything at the current estimate: the live estimate is no worse for it.
+    assert errors[1] <= errors[0] * (1 + 1e-3)
+
+
 def test_changes_after_reseed_report_what_moved(cfg):
     recs, values = chain_records(10)
     core = GraphCore(cfg.graph)

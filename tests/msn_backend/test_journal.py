@@ -61,18 +61,23 @@ def test_not_a_journal(tmp_path):
     assert MAGIC.startswith(b"MSNJ")
 
 
-def test_replaying_a_journal_gives_the_same_graph(cfg, tmp_path):
+@pytest.mark.parametrize("reorder_factor", [20.0, 0.5])
+def test_replaying_a_journal_gives_the_same_graph(cfg, tmp_path, reorder_factor):
+    """Also with reorders: they are decided from re-elimination counts, which a replay reproduces."""
+    cfg.graph.isam2.reorder_factor = reorder_factor
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
     run = tmp_path / "run"
     live = Backend.create(cfg, run)
     feed(live, encoded_stream(path, cfg))
     live.close()
     assert live.stats.refinements_started >= 1
+    assert (live.core.reorders > 0) == (reorder_factor < 1)
     replayed = Backend.resume(run, workers=False)
     assert [r.id for r in replayed.core.records] == [r.id for r in live.core.records]
     assert replayed.core.records == live.core.records
     np.testing.assert_array_equal(poses_of(replayed.core.estimate()), poses_of(live.core.estimate()))
     assert replayed.core.version == live.core.version
+    assert replayed.core.reorders == live.core.reorders
     replayed.close()
 
 
