@@ -302,11 +302,12 @@ class GraphCore:
 
         iSAM2 reorders only the part of the tree an update touches; over a long run with loops the rest of the
         ordering goes stale and updates re-eliminate more and more. A rebuild costs about one elimination of every
-        key, so it is due once updates have re-eliminated ``reorder_factor`` times the keys more than they did just
-        after the last one. Where a rebuild does not help, the next baseline is as high and rebuilds stop. The
-        rule counts variables, not seconds, so a journal replay rebuilds at the same updates. (sphere2500: 4
-        rebuilds, the stream 31.4 -> 21.3 s, update p99 39.6 -> 30.8 ms; parking-garage: 1 rebuild of 0.03 s;
-        smallGrid3D: none.)
+        key; it is due once updates have re-eliminated ``reorder_factor`` times the keys more than they did just
+        after the last one. The factor is well above 1 because the excess also counts what the graph's growth and
+        its loops add, which no rebuild removes (at 1 and 3, parking-garage rebuilt 18 and 9 times for nothing).
+        Where a rebuild does not help, the next baseline is as high, so few follow. The rule counts variables, not
+        seconds, so a journal replay rebuilds at the same updates. (Default 20, sphere2500: 4 rebuilds, the stream
+        31.4 -> 21.3 s, update p99 39.6 -> 30.8 ms; parking-garage: 1 rebuild of 0.03 s; smallGrid3D: none.)
         """
         factor = self.cfg.isam2.reorder_factor
         if factor <= 0:
