@@ -139,6 +139,16 @@ class GraphCore:
             return self._isam.calculateEstimatePose3(key)
         return theta.retract(self._isam.marginalFactor(key).solve(_NO_PARENTS).at(key))
 
+    def settle(self) -> None:
+        """Run iSAM2's pending back-substitution now, for a caller with time to spare.
+
+        Updates leave it pending (see :meth:`pose`); otherwise the next relinearization step does it for every
+        update since, on that update's critical path (about 12 ms each on sphere2500), and so does the next
+        :meth:`estimate`. When nothing is pending it costs next to nothing.
+        """
+        if self._nkeys:
+            self._isam.calculateEstimatePose3(int(self._key_buf[0]))  # getDelta() in C++, without copying delta
+
     def marginal_covariance(self, key: int) -> np.ndarray:
         """6x6 marginal covariance of a pose in its tangent space ([rot, trans]), from iSAM2's Bayes tree."""
         return np.asarray(self._isam.marginalCovariance(key))

@@ -30,8 +30,10 @@ def moved_between(before: gtsam.Values, after: gtsam.Values, tol: float) -> set[
     return {k for k in before.keys() if np.abs(before.atPose3(k).matrix() - after.atPose3(k).matrix()).max() > tol}
 
 
-@pytest.mark.parametrize("poll_every", [1, 3])
-def test_changes_cover_every_moved_estimate(cfg, poll_every):
+@pytest.mark.parametrize(("poll_every", "settle"), [(1, False), (3, False), (3, True)])
+def test_changes_cover_every_moved_estimate(cfg, poll_every, settle):
+    """With ``settle``, the back-substitution runs after every update, as serve does when idle: what it moves
+    between two calls of ``changes`` must still be reported."""
     recs, values = chain_records(30)
     core = GraphCore(cfg.graph)
     core.update(recs[:2], {0: values[0], 1: values[1]})
@@ -44,6 +46,8 @@ def test_changes_cover_every_moved_estimate(cfg, poll_every):
             wrong = gtsam.Pose3(gtsam.Rot3(), np.array([0.5, 0.3, 0.0])).compose(values[i].between(values[0]))
             new.append(between_record(100 + i, FactorKind.LOOP, i, 0, msg_from_pose3(wrong), COV))
         core.update(new, {i: core.pose(i - 1).compose(values[i - 1].between(values[i]))})
+        if settle:
+            core.settle()
         if i % poll_every:
             continue
         changes = core.changes()
@@ -74,6 +78,8 @@ def test_estimate_of_a_new_pose_from_its_marginal_equals_back_substitution(cfg):
             core.iterate()
         elif loop:
             core.rebuild()
+        elif i % 3 == 0:
+            core.settle()  # the back-substitution done ahead leaves the marginal where it was
         exact = core.estimate()
         assert core.pose(i).equals(exact.atPose3(i), 1e-9), f"update {i}"
         assert core.pose(i - 1).equals(exact.atPose3(i - 1), 1e-9)

@@ -81,6 +81,30 @@ def test_measurements_between_known_poses_wait_briefly_for_the_next_keyframe(cfg
     assert node._commit_due(True, final=True)
 
 
+def test_back_substitution_runs_ahead_only_while_no_input_waits(cfg, monkeypatch):
+    """After publishing new poses, serve back-substitutes while the front-ends answer, but never makes waiting
+    input wait: that sample is kept for the next step, not lost."""
+    from msn_backend.backend import Backend
+    from msn_backend.service import GraphNode
+
+    class Inbound:  # Zenoh's FIFO channel, as far as _settle sees it
+        def __init__(self, samples):
+            self.samples = list(samples)
+
+        def try_recv(self):
+            return self.samples.pop(0) if self.samples else None
+
+    backend = Backend.create(cfg, None, workers=False)
+    node = GraphNode(cfg, backend, session=None)
+    settled = []
+    monkeypatch.setattr(backend.core, "settle", lambda: settled.append(True))
+    node._settle(Inbound(["sample"]))
+    assert settled == [] and node._stash == ["sample"]
+    node._settle(Inbound([]))
+    assert settled == [True]
+    backend.close()
+
+
 def test_stream_end_to_end(backend_process, tmp_path):
     backend = backend_process()
     batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
