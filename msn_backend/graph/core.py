@@ -132,7 +132,7 @@ class GraphCore:
         For a key the last update added, the exact solution from its marginal (0.05 ms). Any other key pays
         iSAM2's back-substitution of every clique the updates since the last one touched; a stream that only
         asks for its newest pose (to initialize the next one, to publish it) leaves that work to the
-        relinearization steps, which do it once for ten updates.
+        relinearization steps, which do it once for ten updates, or to :meth:`settle` when there is time.
         """
         theta = self._fresh.get(key) if len(self._fresh) <= MARGINAL_MAX_NEW_KEYS else None
         if theta is None:
