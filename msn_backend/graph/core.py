@@ -153,6 +153,10 @@ class GraphCore:
         """6x6 marginal covariance of a pose in its tangent space ([rot, trans]), from iSAM2's Bayes tree."""
         return np.asarray(self._isam.marginalCovariance(key))
 
+    def joint_marginal_covariance(self, key_a: int, key_b: int) -> np.ndarray:
+        """12x12 joint marginal covariance of two poses, blocks in the order (a, b), from iSAM2's Bayes tree."""
+        return np.asarray(self._isam.jointMarginalCovariance([key_a, key_b]).fullMatrix())
+
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """iSAM2's factors: exactly the active records (removed slots are null, which GTSAM skips).
 
@@ -280,14 +284,31 @@ class GraphCore:
         self._rebuilt_since_mark = True
         self._slot = {r.id: s for r, s in zip(ordered, result.getNewFactorsIndices(), strict=True)}
 
-    def reseed(self, values: gtsam.Values) -> UpdateResult:
-        """Replace the linearization point with a batch result; keys missing from it keep their estimates."""
+    def reseed(
+        self, values: gtsam.Values, remove: Iterable[int] = (), add: Iterable[FactorRecord] = ()
+    ) -> UpdateResult:
+        """Replace the linearization point with a batch result; keys missing from it keep their estimates.
+
+        ``remove`` and ``add`` change records in the same rebuild (loops a consistency check retracted or
+        reinstated); added records may only join keys the graph has.
+        """
         t0 = time.perf_counter()
         before = self.estimate()
         seed = gtsam.Values(values)
         for k in before.keys():
             if not seed.exists(k):
                 seed.insert(k, before.atPose3(k))
+        add = list(add)
+        for r in add:
+            if r.id in self._records:
+                raise GraphCoreError(f"record {r.id} is already in the graph")
+            missing = [k for k in r.keys if not seed.exists(k)]
+            if missing:
+                raise GraphCoreError(f"record {r.id} ({r.kind}) joins keys the graph does not have: {missing}")
+        removed = [rid for rid in remove if rid in self._records]
+        self._drop(removed)
+        for r in add:
+            self._records[r.id] = r
         recoveries: list[int] = []
         try:
             self.rebuild(seed)
@@ -299,8 +320,8 @@ class GraphCore:
         self.version += 1
         return UpdateResult(
             version=self.version,
-            added_records=[],
-            removed_records=[],
+            added_records=[r.id for r in add],
+            removed_records=removed,
             duration_s=time.perf_counter() - t0,
             recoveries=recoveries,
         )

@@ -48,14 +48,25 @@ def gate_d2(z: gtsam.Pose3, cov_z: np.ndarray, T_est: gtsam.Pose3, cov_est: np.n
     return residual_d2(z, cov_z + cov_est, T_est)
 
 
-def relative_covariance(T_a_b: gtsam.Pose3, cov_a: np.ndarray, cov_b: np.ndarray) -> np.ndarray:
-    """Covariance of T_a_b = T_w_a^-1 T_w_b from the marginal covariances of a and b taken as independent.
+def relative_covariance(T_a_b: gtsam.Pose3, joint: np.ndarray) -> np.ndarray:
+    """Covariance of T_a_b = T_w_a^-1 T_w_b from the 12x12 joint marginal of (a, b), blocks in that order.
 
-    Both marginals grow with the path from the gauge, so their sum over-states the relative uncertainty: the
-    gate errs on the side of letting a loop through to the later layers.
+    (T_w_a Exp(xi_a))^-1 T_w_b Exp(xi_b) = T_a_b Exp(-Ad(T_a_b^-1) xi_a + xi_b), so J = [-Ad(T_a_b^-1), I].
+    The cross terms matter: two poses far along one trajectory share most of their uncertainty (the drift
+    before the older one), and adding their marginals as if independent overstates the relative uncertainty by
+    orders of magnitude on long runs.
     """
-    A = T_a_b.inverse().AdjointMap()
-    return A @ cov_a @ A.T + cov_b
+    J = np.hstack([-T_a_b.inverse().AdjointMap(), np.eye(6)])
+    return J @ np.asarray(joint, dtype=float).reshape(12, 12) @ J.T
+
+
+def reversed_measurement(T_a_b: gtsam.Pose3, cov: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+    """The same measurement written b -> a: T_b_a and its covariance.
+
+    Exact, not a linearization: the BetweenFactor error of the reversed measurement is -Ad(T_a_b) times the
+    original's, so both give the same whitened error everywhere.
+    """
+    return T_a_b.inverse(), inverse_covariance(T_a_b, cov)
 
 
 def cycle_d2(

@@ -105,6 +105,7 @@ def test_a_rebuild_keeps_the_newest_keys_at_the_root(cfg):
 
 def test_reorders_change_the_ordering_not_the_solution(cfg):
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    cfg.loops.trust_frontend_loops = True  # every loop of the file in the live graph: the stream reorders need
     errors, reorders = [], []
     for factor in (0.0, 0.5):
         cfg.graph.isam2.reorder_factor = factor
@@ -206,3 +207,24 @@ def test_reseed_that_leaves_a_key_without_information_is_damped(cfg):
     assert any(r.kind is FactorKind.DAMPING and r.keys == [10] for r in core.records)
     np.testing.assert_allclose(core.pose(10).translation(), far.translation(), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(poses_of(core.estimate())[:3], poses_of(seed)[:3], atol=1e-6)
+
+
+def test_reseed_takes_records_out_and_puts_records_in(cfg):
+    """What a consistency check's verdict does: the graph after it equals one built from the new record set."""
+    recs, values = chain_records(20)
+    wrong = gtsam.Pose3(gtsam.Rot3(), np.array([3.0, 0.0, 0.0])).compose(values[19].between(values[2]))
+    false = between_record(100, FactorKind.LOOP, 19, 2, msg_from_pose3(wrong), COV)
+    true = between_record(101, FactorKind.LOOP, 18, 3, msg_from_pose3(values[18].between(values[3])), COV)
+    core = GraphCore(cfg.graph)
+    core.update(recs + [false], values)
+    seed = gtsam.Values()
+    for k, T in values.items():
+        seed.insert(k, T)
+    result = core.reseed(seed, remove=[100], add=[true])
+    assert result.removed_records == [100] and result.added_records == [101]
+    assert sorted(r.id for r in core.records) == [*range(20), 101]
+    assert [r.id for r in core.removed] == [100]
+    expected = gtsam.LevenbergMarquardtOptimizer(graph_from_records(recs + [true]), seed).optimize()
+    assert core.error() == pytest.approx(graph_from_records(recs + [true]).error(expected), abs=1e-9)
+    with pytest.raises(Exception, match="does not have"):
+        core.reseed(seed, add=[between_record(102, FactorKind.LOOP, 5, 77, msg_from_pose3(gtsam.Pose3()), COV)])
