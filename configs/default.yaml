@@ -75,8 +75,8 @@ loops:
   top_k: 5
   # Most recent own keyframes excluded from place recognition.
   temporal_gap: 30
-  # Front-ends' RelativePose loops skip the rejection layers (robust kernel only); false gates them too.
-  trust_frontend_loops: true
+  # Opt-in: front-ends' RelativePose loops skip every layer (robust kernel only); by default all are gated.
+  trust_frontend_loops: false
   # Lowe ratio test on local descriptor matches (best / second best distance).
   match_ratio: 0.8
   # Putative descriptor matches needed before RANSAC runs.
@@ -97,6 +97,8 @@ loops:
   mahalanobis: true
   # Chi-square (6 DoF) quantile of the Mahalanobis gate.
   mahalanobis_p: 0.999
+  # Loops spanning more keyframes of one chain skip the joint-marginal gate (costly there) for PCM and the consistency check, unless the chain's own uncertainty already refuses them; 0: never skip.
+  joint_gate_max_span: 200
   # Pairwise consistency (PCM): accept loops only in a mutually consistent group.
   pcm: true
   # Chi-square (6 DoF) quantile of the pairwise consistency test.
@@ -105,12 +107,22 @@ loops:
   pcm_min_group: 3
   # Keyframes along either trajectory within which two loops are compared.
   pcm_window: 20
+  # Accepted loops nearest to a new one that vote on it (PCM), at most.
+  pcm_max_votes: 5
   # After an update, remove the newest loops if the graph cannot agree with them.
   post_check: true
   # Mean chi-square (6 DoF) residual of the newest loops after the update above which they are removed.
   post_check_chi2: 100.0
   # Extra Gauss-Newton steps (forced relinearization) the graph gets to agree before loops are removed.
   post_check_iterations: 3
+  # Refinements weigh every measured loop against all others (robust solve): they retract and reinstate loops.
+  consistency: true
+  # DCS phi (whitened units) of the consistency check's robust solve.
+  consistency_phi: 1.0
+  # Consistency check: a loop disagrees beyond this many times the 90th percentile of the plausible loops' residual d2 (as well as beyond the gate's quantile); 0 turns it off.
+  consistency_fence: 50.0
+  # Seconds a consistency check may take; the starts it has not reached by then are skipped (reported).
+  consistency_budget_s: 120.0
 # Front-end tracking thresholds.
 tracking:
   # Mean optical flow (px) that makes a new keyframe (paper: tau_flow).

@@ -37,9 +37,15 @@ from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
 from msn_backend.graph.core import GraphCore, UpdateResult
-from msn_backend.graph.refine import RefinementWorker, arrays_to_values, refine_graph, reply_from_outcome
-from msn_backend.loops import gates
-from msn_backend.loops.closer import Loop, LoopCloser, LoopStatus
+from msn_backend.graph.refine import (
+    RefinementWorker,
+    arrays_to_values,
+    refine_checked,
+    refine_graph,
+    reply_from_outcome,
+)
+from msn_backend.loops import consistency, gates
+from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
 from msn_backend.loops.verify import FeatureSet
 from msn_backend.schema import (
     Event,
@@ -131,6 +137,13 @@ class Stats:
     refinements_started: int = 0
     refinements_applied: int = 0
     loops_since_refinement: int = 0
+    """Loop decisions since the last refinement started (what triggers the next one and its check)."""
+    retractions: int = 0
+    """Accepted loops a consistency check took out."""
+    reinstatements: int = 0
+    """Refused loops it put in."""
+    confirmations: int = 0
+    """Held (or waiting) loops it put in."""
 
 
 def _audit(lp: Loop) -> LoopAudit:
@@ -159,7 +172,8 @@ class Backend:
         self.session = session
         self.journal = journal
         self.core = GraphCore(cfg.graph)
-        self.loops = LoopCloser(cfg.loops)
+        # Only a session that runs consistency checks can hold loops for them.
+        self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
         self.keys = KeyScheme()
         self.keyframes: dict[tuple[str, int], KeyframeState] = {}
         self.seqs = SeqTracker()
@@ -190,6 +204,9 @@ class Backend:
         self._worker: RefinementWorker | None = None
         if workers and cfg.refinement.enabled:
             self._worker = RefinementWorker(cfg.refinement)
+        self._check_ids: list[int] = []  # loop ids of the candidates of the consistency check in flight
+        self._pooled_seen = 0  # the closer's pooled count at the last commit
+        self._verdict_waiting = False  # loops a check put in wait for an update (see commit_wanted)
         self._journal_entries = 0
         self._ack_points: deque[tuple[int, dict[str, int]]] = deque()  # (journal entries, contiguous seqs)
         self._acked: dict[str, int] = {}
@@ -289,6 +306,7 @@ class Backend:
                 rc.relative_error_tol,
             )
             self._handle_reply(reply_from_outcome(out), final=True)
+            self._final_check()
         if worker is not None:
             worker.close(cancel=True)
         summary = self.summary()
@@ -411,25 +429,39 @@ class Backend:
         decide = self.loops.flush if flush else self.loops.decide
         decided = decide(self.core, self._same_frame)
         accepted = [lp for lp in decided if lp.status is LoopStatus.ACCEPTED]
-        g = self.cfg.graph
         for lp in accepted:
             lp.record_id = self._next_record_id
             self._next_record_id += 1
-            rec = between_record(
-                lp.record_id,
-                FactorKind.LOOP,
-                lp.key_from,
-                lp.key_to,
-                msg_from_pose3(lp.T_from_to),
-                lp.covariance,
-                g.loop_kernel,
-                g.loop_kernel_param,
-                lp.origin,
-            )
-            self._waiting.append(rec)
-            self.stats.loops_since_refinement += 1
-        self._report_loops([lp for lp in decided if lp.status is LoopStatus.REJECTED])
+            self._waiting.append(self._loop_record(lp))
+        # Every decision is news for the consistency check: a refused loop may be true and the map bent.
+        self.stats.loops_since_refinement += sum(lp.oriented is not None for lp in decided)
+        self.stats.loops_since_refinement += self.loops.pooled - self._pooled_seen
+        self._pooled_seen = self.loops.pooled
+        self._report_loops([lp for lp in decided if lp.status in (LoopStatus.REJECTED, LoopStatus.HELD)])
         return accepted
+
+    def _loop_record(self, lp: Loop) -> FactorRecord:
+        """The loop's factor as sent (its direction, the configured kernel)."""
+        g = self.cfg.graph
+        return between_record(
+            lp.record_id,
+            FactorKind.LOOP,
+            lp.key_from,
+            lp.key_to,
+            msg_from_pose3(lp.T_from_to),
+            lp.covariance,
+            g.loop_kernel,
+            g.loop_kernel_param,
+            lp.origin,
+        )
+
+    def _oriented_record(self, lp: Loop) -> FactorRecord:
+        """The same factor written from the loop's newer end."""
+        o, g = lp.oriented, self.cfg.graph
+        return between_record(
+            lp.record_id, FactorKind.LOOP, o.key_new, o.key_old, msg_from_pose3(o.T_new_old), o.cov,
+            g.loop_kernel, g.loop_kernel_param, lp.origin,
+        )  # fmt: skip
 
     def _same_frame(self, robot_a: str, robot_b: str) -> bool:
         return robot_a == robot_b or (robot_a in self._joined and robot_b in self._joined)
@@ -446,8 +478,7 @@ class Backend:
         def residuals() -> list[float]:
             out = []
             for lp in accepted:
-                T_est = self.core.pose(lp.key_from).between(self.core.pose(lp.key_to))
-                out.append(gates.residual_d2(lp.T_from_to, lp.covariance, T_est))
+                out.append(self._residual_d2(lp))
             return out
 
         limit = self.cfg.loops.post_check_chi2
@@ -468,13 +499,19 @@ class Backend:
             self.loops.reject_after_update(accepted, reason)
         self._report_loops(accepted)
 
-    def _report_loops(self, loops: list[Loop]) -> None:
+    def _report_loops(self, loops: list[Loop], retracted: bool = False) -> None:
         for lp in loops:
             accepted = lp.status is LoopStatus.ACCEPTED
+            kind = EventKind.LOOP_ACCEPTED if accepted else EventKind.LOOP_REJECTED
+            verb = "accepted" if accepted else "rejected"
+            if lp.status is LoopStatus.HELD:
+                kind, verb = EventKind.LOOP_HELD, "held"
+            elif retracted:
+                kind, verb = EventKind.LOOP_RETRACTED, "retracted"
             self.emit(
-                EventKind.LOOP_ACCEPTED if accepted else EventKind.LOOP_REJECTED,
+                kind,
                 f"loop {lp.robot_from}/{lp.id_from} -> {lp.robot_to}/{lp.id_to} ({lp.source.value}) "
-                f"{'accepted' if accepted else 'rejected'} by {lp.layer.value}: {lp.reason}",
+                f"{verb} by {lp.layer.value}: {lp.reason}",
                 robot=lp.robot_from,
                 source=lp.origin.source,
                 seq=lp.origin.seq,
@@ -652,6 +689,7 @@ class Backend:
         """
         t0 = time.perf_counter()
         self.uncommitted = self.uncommitted_keyframes = 0
+        self._verdict_waiting = False
         journaling = self.journal is not None and not self._replaying
         if journaling:  # group commit: the disk works while iSAM2 does
             self.journal.sync_async()
@@ -675,6 +713,13 @@ class Backend:
             if housekeeping:
                 self.housekeeping()
         return result
+
+    @property
+    def commit_wanted(self) -> bool:
+        """Whether a commit would do something with no new input: add loops a consistency check put in, or
+        decide loops whose keyframes entered the graph at the last commit. While input flows the next commit does
+        both; when it stops (the end of a stream), the service commits for them, or they would wait for ever."""
+        return self._verdict_waiting or self.loops.decidable(self.core)
 
     def _emit_recoveries(self, result: UpdateResult) -> None:
         for key in result.recoveries:
@@ -763,7 +808,12 @@ class Backend:
 
     def _start_refinement(self, initialization: Initialization | None = None) -> None:
         init = initialization or self.cfg.refinement.initialization
-        self._worker.submit(self.core.records, self.core.estimate(), init)
+        check = self._check_request()
+        if check is None:
+            self._worker.submit(self.core.records, self.core.estimate(), init)
+        else:
+            base, candidates, accepted, proposed, self._check_ids = check
+            self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
         self._last_refine_start = time.perf_counter()
         self.stats.loops_since_refinement = 0
         self.stats.refinements_started += 1
@@ -784,6 +834,8 @@ class Backend:
         if reply.error:
             self._back_off(applied=False)
             self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **reply.attempts, **numbers)
+            return
+        if reply.checked and self._apply_verdict(reply, numbers, final):
             return
         threshold = 1.0 - (0.0 if final else self.cfg.refinement.min_improvement)
         if reply.final_error >= reply.initial_error * threshold:
@@ -840,7 +892,164 @@ class Backend:
 
     def _apply_refinement(self, entry: RefinementEntry) -> None:
         """Replay of a journaled refinement; ``reseed`` keeps the estimate of keys the result lacks."""
-        self.core.reseed(arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7)))
+        if entry.retracted or entry.reinstated:
+            self._apply_decisions(entry)
+        else:
+            self.core.reseed(arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7)))
+
+    # -- the consistency check ----------------------------------------------------------------------------
+
+    def _check_request(self):
+        """What a consistency check weighs: (every record but the accepted loops, each measured loop's record,
+        whether the graph has it, whether the layers proposed it, its loop id); None when it is off or there is
+        no loop to weigh. Proposed: held for the check, waiting for PCM's company or refused for want of it (all
+        passed the Mahalanobis gate)."""
+        if not self.cfg.loops.consistency:
+            return None
+        loops = self.loops.measured()
+        if not loops:
+            return None
+        accepted = [lp.status is LoopStatus.ACCEPTED for lp in loops]
+        in_graph = {lp.record_id for lp, a in zip(loops, accepted, strict=True) if a}
+        base = [r for r in self.core.records if r.id not in in_graph]
+        # The factors the graph has (a reinstated loop's may still wait for the next update), each written from its
+        # newer end: the same factor, and the check's arithmetic then cannot depend on the direction it was sent.
+        records = [self._oriented_record(lp) for lp in loops]
+        proposed = [lp.status in (LoopStatus.HELD, LoopStatus.PENDING) or lp.layer is LoopLayer.PCM for lp in loops]
+        return base, records, accepted, proposed, [lp.loop_id for lp in loops]
+
+    def _check_params(self) -> tuple[float, float, float, float]:
+        """DCS phi, the limit on residual d2 (the gate's chi-square quantile), the fence and the time budget."""
+        c = self.cfg.loops
+        return c.consistency_phi, gates.chi2_threshold(c.mahalanobis_p), c.consistency_fence, c.consistency_budget_s
+
+    def _final_check(self) -> None:
+        """The consistency check at the end of a session, unless every measured loop is in the graph and agrees
+        with the estimate (then a robust solve would keep them all, and a clean graph pays nothing)."""
+        check = self._check_request()
+        if check is None:
+            return
+        base, candidates, accepted, proposed, ids = check
+        estimate = self.core.estimate()
+        phi, limit, fence, budget_s = self._check_params()
+        if all(accepted):
+            d2 = [consistency.residual_d2(r, estimate) for r in candidates]
+            if max(d2) <= consistency.threshold(d2, limit, fence):
+                return
+        rc = self.cfg.refinement
+        out = refine_checked(
+            base, candidates, accepted, proposed, estimate, phi, limit, fence, rc.max_iterations, rc.relative_error_tol,
+            budget_s,
+        )  # fmt: skip
+        self._check_ids = ids
+        self._handle_reply(reply_from_outcome(out), final=True)
+
+    def _apply_verdict(self, reply, numbers: dict, final: bool = False) -> bool:
+        """Turn a check's verdict into retractions and reinstatements; False when it changes no decision.
+
+        Only loops still as they were when the check started change: the graph went on meanwhile.
+        """
+        ids, self._check_ids = self._check_ids, []
+        keep = set(reply.inliers)
+        retract: list[tuple[int, float]] = []
+        reinstate: list[tuple[int, float]] = []
+        for i, (loop_id, d2) in enumerate(zip(ids, reply.candidate_d2, strict=True)):
+            status = self.loops.loops[loop_id].status
+            if i in keep and status in (LoopStatus.REJECTED, LoopStatus.HELD, LoopStatus.PENDING):
+                reinstate.append((loop_id, d2))
+            elif i not in keep and status in (LoopStatus.ACCEPTED, LoopStatus.HELD):
+                retract.append((loop_id, d2))  # a pooled one the check leaves out still waits for company
+        if not retract and not reinstate:
+            return False
+        # Loops the live estimate agrees with only add factors: they go into the next update, a few milliseconds
+        # where a rebuild costs a hundred and more. Anything else re-seeds the graph at the check's solution: a
+        # retraction (the loop had bent the map), a loop that closes a drift (one Gauss-Newton step from the old
+        # linearization point can diverge on it), and the final check (a session ends at its solution).
+        limit = gates.chi2_threshold(self.cfg.loops.mahalanobis_p)
+        reseed = (
+            final
+            or any(self.loops.loops[i].status is LoopStatus.ACCEPTED for i, _ in retract)
+            or any(self._disagrees(self.loops.loops[i], limit) for i, _ in reinstate)
+        )
+        entry = RefinementEntry(
+            reply.keys if reseed else [],
+            reply.poses if reseed else b"",
+            reply.final_error,
+            reply.initialization,
+            retracted=[i for i, _ in retract],
+            reinstated=[i for i, _ in reinstate],
+            decision_d2=[d for _, d in retract + reinstate],
+            checked_loops=len(ids),
+            check_limit=reply.limit,
+        )
+        before = self.core.error()
+        if self.journal is not None:
+            self.journal.append(entry)
+            self._journal_entries += 1
+        self._apply_decisions(entry)
+        self._back_off(applied=True)
+        self.stats.refinements_applied += 1
+        self.emit(
+            EventKind.REFINEMENT,
+            f"consistency check over {len(ids)} loops applied: {len(retract)} taken out or refused, "
+            f"{len(reinstate)} put in; error {before:.6g} -> {reply.final_error:.6g} (the graph changed with them)",
+            applied=1,
+            out=len(retract),
+            put_in=len(reinstate),
+            error_before=before,
+            error_after=reply.final_error,
+            **reply.attempts,
+            **numbers,
+        )
+        return True
+
+    def _residual_d2(self, lp: Loop) -> float:
+        """The loop's residual against the estimate, from its newer end (the same whichever way it was sent)."""
+        o = lp.oriented
+        return gates.residual_d2(o.T_new_old, o.cov, self.core.pose(o.key_new).between(self.core.pose(o.key_old)))
+
+    def _disagrees(self, lp: Loop, limit: float) -> bool:
+        return self._residual_d2(lp) > limit
+
+    def _apply_decisions(self, entry: RefinementEntry) -> None:
+        """Retract and reinstate the entry's loops, and re-seed at its poses if it has any (live and on replay)."""
+        limit = entry.check_limit
+        n = entry.checked_loops
+        d2 = iter(entry.decision_d2)
+        retracted = [self.loops.loops[i] for i in entry.retracted]
+        reinstated = [self.loops.loops[i] for i in entry.reinstated]
+        was_in = [lp.status is LoopStatus.ACCEPTED for lp in retracted]  # the others were held: no record
+        remove = [lp.record_id for lp, a in zip(retracted, was_in, strict=True) if a]
+        for lp in retracted:
+            v = next(d2)
+            lp.numbers["check_d2"] = v
+            self.loops.retract(
+                lp, f"residual d2 {v:.3g} > {limit:.3g} at the consistency solution over all {n} measured loops"
+            )
+        added = []
+        for lp in reinstated:
+            v = next(d2)
+            lp.numbers["check_d2"] = v
+            lp.record_id = self._next_record_id
+            self._next_record_id += 1
+            added.append(self._loop_record(lp))
+            verb = "reinstated" if lp.status is LoopStatus.REJECTED else "confirmed"
+            self.stats.reinstatements += verb == "reinstated"
+            self.stats.confirmations += verb == "confirmed"
+            self.loops.reinstate(
+                lp, f"{verb}: residual d2 {v:.3g} <= {limit:.3g} at the consistency solution over all {n} loops"
+            )
+        self.stats.retractions += len(remove)
+        if entry.keys:
+            values = arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7))
+            added, weak_priors = self._join_robots(added)  # an inter-robot loop may join a robot to the map
+            self._emit_recoveries(self.core.reseed(values, remove=remove + weak_priors, add=added))
+        else:
+            assert not remove, "a retraction always re-seeds"
+            self._waiting.extend(added)  # both ends are in the graph: they enter with the next update
+            self._verdict_waiting = bool(added) and not self._replaying
+        self._report_loops([lp for lp, a in zip(retracted, was_in, strict=True) if a], retracted=True)
+        self._report_loops([lp for lp, a in zip(retracted, was_in, strict=True) if not a] + reinstated)
 
     # -- outputs ------------------------------------------------------------------------------------------
 
@@ -929,6 +1138,10 @@ class Backend:
             "reorders": self.core.reorders,
             "refinements_started": self.stats.refinements_started,
             "refinements_applied": self.stats.refinements_applied,
+            "loops_retracted": self.stats.retractions,
+            "loops_reinstated": self.stats.reinstatements,
+            "loops_confirmed": self.stats.confirmations,
+            "loops_held": sum(lp.status is LoopStatus.HELD for lp in self.loops.loops),
             "p50_update_ms": pct(50),
             "p90_update_ms": pct(90),
             "p99_update_ms": pct(99),

@@ -119,7 +119,7 @@ class LoopConfig:
     top_k: int = doc(5, "Candidates taken from the descriptor index per keyframe.")
     temporal_gap: int = doc(30, "Most recent own keyframes excluded from place recognition.")
     trust_frontend_loops: bool = doc(
-        True, "Front-ends' RelativePose loops skip the rejection layers (robust kernel only); false gates them too."
+        False, "Opt-in: front-ends' RelativePose loops skip every layer (robust kernel only); by default all are gated."
     )
     # Geometric verification (msn_backend.loops.verify)
     match_ratio: float = doc(0.8, "Lowe ratio test on local descriptor matches (best / second best distance).")
@@ -133,16 +133,35 @@ class LoopConfig:
     # Layered outlier rejection (msn_backend.loops.gates)
     mahalanobis: bool = doc(True, "Gate each loop against the current estimate and its marginal covariance.")
     mahalanobis_p: float = doc(0.999, "Chi-square (6 DoF) quantile of the Mahalanobis gate.")
+    joint_gate_max_span: int = doc(
+        200,
+        "Loops spanning more keyframes of one chain skip the joint-marginal gate (costly there) for PCM and the"
+        " consistency check, unless the chain's own uncertainty already refuses them; 0: never skip.",
+    )
     pcm: bool = doc(True, "Pairwise consistency (PCM): accept loops only in a mutually consistent group.")
     pcm_p: float = doc(0.99, "Chi-square (6 DoF) quantile of the pairwise consistency test.")
     pcm_min_group: int = doc(3, "Mutually consistent loops needed before a group is accepted.")
     pcm_window: int = doc(20, "Keyframes along either trajectory within which two loops are compared.")
+    pcm_max_votes: int = doc(5, "Accepted loops nearest to a new one that vote on it (PCM), at most.")
     post_check: bool = doc(True, "After an update, remove the newest loops if the graph cannot agree with them.")
     post_check_chi2: float = doc(
         100.0, "Mean chi-square (6 DoF) residual of the newest loops after the update above which they are removed."
     )
     post_check_iterations: int = doc(
         3, "Extra Gauss-Newton steps (forced relinearization) the graph gets to agree before loops are removed."
+    )
+    consistency: bool = doc(
+        True,
+        "Refinements weigh every measured loop against all others (robust solve): they retract and reinstate loops.",
+    )
+    consistency_phi: float = doc(1.0, "DCS phi (whitened units) of the consistency check's robust solve.")
+    consistency_fence: float = doc(
+        50.0,
+        "Consistency check: a loop disagrees beyond this many times the 90th percentile of the plausible loops'"
+        " residual d2 (as well as beyond the gate's quantile); 0 turns it off.",
+    )
+    consistency_budget_s: float = doc(
+        120.0, "Seconds a consistency check may take; the starts it has not reached by then are skipped (reported)."
     )
 
 

@@ -172,7 +172,7 @@ class GraphNode:
         """Commit what came, unless it only relates known poses and may wait (``HOLD_S``) for a keyframe."""
         b = self.backend
         if not (got_samples or self._held_since is not None):
-            return False
+            return b.commit_wanted  # idle: loops left to decide or to put in when the input stopped
         if final or b.uncommitted_keyframes or not b.uncommitted:
             self._held_since = None
             return True

@@ -19,8 +19,9 @@ import msgspec
 import numpy as np
 
 from factors.builders import graph_from_records, pose3_from_array, pose_rows
-from factors.records import FactorRecord
+from factors.records import FactorKind, FactorRecord
 from msn_backend.config import Initialization, RefinementConfig
+from msn_backend.loops import consistency
 
 
 class RefineRequest(msgspec.Struct):
@@ -32,6 +33,16 @@ class RefineRequest(msgspec.Struct):
     initialization: str
     max_iterations: int
     relative_error_tol: float
+    candidates: list[FactorRecord] = []
+    """Loop records for the consistency check (``records`` then holds everything else); none: a plain solve."""
+    accepted: list[bool] = []
+    """Per candidate: whether the live graph has it (the current graph is ``records`` + those)."""
+    proposed: list[bool] = []
+    """Per candidate: let through by the incremental layers but not added (held, or refused for want of company)."""
+    consistency_phi: float = 1.0
+    consistency_limit: float = 22.46
+    consistency_fence: float = 50.0
+    consistency_budget_s: float = 120.0
 
 
 class RefineReply(msgspec.Struct):
@@ -48,6 +59,14 @@ class RefineReply(msgspec.Struct):
     duration_s: float
     error: str = ""
     """Non-empty when every attempt failed."""
+    checked: bool = False
+    """A consistency check ran: ``inliers`` is its verdict, ``final_error`` that of the graph with them."""
+    inliers: list[int] = []
+    """Indices of the request's candidates the check keeps."""
+    candidate_d2: list[float] = []
+    """Each candidate's squared Mahalanobis residual at the returned poses."""
+    limit: float = 0.0
+    """The check's outlier threshold on those residuals."""
 
 
 @dataclass
@@ -60,6 +79,10 @@ class RefineOutcome:
     iterations: int = 0
     duration_s: float = 0.0
     error: str = ""
+    checked: bool = False
+    inliers: list[int] = field(default_factory=list)
+    candidate_d2: list[float] = field(default_factory=list)
+    limit: float = 0.0
 
 
 def arrays_to_values(keys: list[int], poses: np.ndarray) -> gtsam.Values:
@@ -135,6 +158,48 @@ def refine_graph(
     return RefineOutcome(best[1], initial_error, best[0], best[2], attempts, best[3], time.perf_counter() - t0)
 
 
+def refine_checked(
+    base: list[FactorRecord],
+    candidates: list[FactorRecord],
+    accepted: list[bool],
+    proposed: list[bool],
+    initial: gtsam.Values,
+    phi: float,
+    limit: float,
+    fence: float,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-7,
+    budget_s: float = float("inf"),
+) -> RefineOutcome:
+    """The consistency check over ``candidates`` (see :mod:`msn_backend.loops.consistency`) as a refinement.
+
+    The check weighs the measured factors only: damping priors (the graph core's own, from recoveries) would bias
+    every proposal towards where the estimate was when a system was indeterminant. Where the graph is not
+    determined without them, the check runs with them.
+    """
+    t0 = time.perf_counter()
+    current = graph_from_records(base + [r for r, a in zip(candidates, accepted, strict=True) if a])
+    initial_error = current.error(initial)
+    measured = [r for r in base if r.kind is not FactorKind.DAMPING]
+    for records in [measured, base] if len(measured) < len(base) else [base]:
+        try:
+            v = consistency.check(
+                records, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations,
+                relative_error_tol, budget_s,
+            )  # fmt: skip
+            break
+        except consistency.ConsistencyError as exc:
+            error = str(exc)
+    else:
+        return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, error)
+    final_error = graph_from_records(base + [candidates[i] for i in v.inliers]).error(v.values)
+    attempts = {f"check_{k}": a for k, a in v.attempts.items()}
+    return RefineOutcome(
+        v.values, initial_error, final_error, f"check_{v.start}", attempts, v.iterations,
+        time.perf_counter() - t0, checked=True, inliers=v.inliers, candidate_d2=v.d2, limit=v.limit,
+    )  # fmt: skip
+
+
 def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
     keys, poses = pose_rows(out.values) if out.values is not None else ([], np.zeros((0, 7)))
     return RefineReply(
@@ -148,6 +213,10 @@ def reply_from_outcome(out: RefineOutcome, request_id: int = 0) -> RefineReply:
         iterations=out.iterations,
         duration_s=out.duration_s,
         error=out.error,
+        checked=out.checked,
+        inliers=out.inliers,
+        candidate_d2=out.candidate_d2,
+        limit=out.limit,
     )
 
 
@@ -181,9 +250,16 @@ def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
             return
         req = _REQ.decode(raw)
         initial = arrays_to_values(req.keys, np.frombuffer(req.poses).reshape(-1, 7))
-        out = refine(
-            req.records, initial, Initialization(req.initialization), req.max_iterations, req.relative_error_tol
-        )
+        if req.candidates:
+            out = refine_checked(
+                req.records, req.candidates, req.accepted, req.proposed, initial, req.consistency_phi,
+                req.consistency_limit, req.consistency_fence, req.max_iterations, req.relative_error_tol,
+                req.consistency_budget_s,
+            )  # fmt: skip
+        else:
+            out = refine(
+                req.records, initial, Initialization(req.initialization), req.max_iterations, req.relative_error_tol
+            )
         reply = reply_from_outcome(out, req.request_id)
         replies.put(_ENC.encode(reply))
 
@@ -237,7 +313,18 @@ class RefinementWorker:
     def busy(self) -> bool:
         return self.in_flight is not None
 
-    def submit(self, records: list[FactorRecord], initial: gtsam.Values, initialization: Initialization) -> int:
+    def submit(
+        self,
+        records: list[FactorRecord],
+        initial: gtsam.Values,
+        initialization: Initialization,
+        candidates: list[FactorRecord] = (),
+        accepted: list[bool] = (),
+        proposed: list[bool] = (),
+        check: tuple[float, float, float, float] = (1.0, 22.46, 50.0, 120.0),
+    ) -> int:
+        """A solve of ``records``; with ``candidates`` (loops), the consistency check over them instead, with
+        ``check`` = (DCS phi, limit, fence, budget) of :func:`msn_backend.loops.consistency.check`."""
         if self.busy:
             raise RuntimeError("a refinement is already running")
         if not self._proc.is_alive():
@@ -251,6 +338,13 @@ class RefinementWorker:
             initialization=initialization.value,
             max_iterations=self.cfg.max_iterations,
             relative_error_tol=self.cfg.relative_error_tol,
+            candidates=list(candidates),
+            accepted=list(accepted),
+            proposed=list(proposed),
+            consistency_phi=check[0],
+            consistency_limit=check[1],
+            consistency_fence=check[2],
+            consistency_budget_s=check[3],
         )
         self._requests.put(_ENC.encode(req))
         self.in_flight = self._next_id

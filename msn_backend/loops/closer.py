@@ -7,7 +7,9 @@ Every loop ends as one :class:`Loop` with the layer and the numbers that decided
 
 from __future__ import annotations
 
+import bisect
 import enum
+import logging
 import zlib
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -21,6 +23,12 @@ from msn_backend.config import LoopConfig
 from msn_backend.loops import gates
 from msn_backend.loops.index import DescriptorIndex
 from msn_backend.loops.verify import FeatureSet, verify
+
+log = logging.getLogger(__name__)
+
+CHAIN_MARGIN = 4.0
+"""The odometry chain's bound refuses a loop outright only this far beyond the gate (it is linearized at the
+composed odometry, not at the estimate)."""
 
 
 class LoopSource(enum.StrEnum):
@@ -36,6 +44,8 @@ class LoopStatus(enum.StrEnum):
     PENDING = "pending"
     ACCEPTED = "accepted"
     REJECTED = "rejected"
+    HELD = "held"
+    """Passed the incremental layers, but the map does not agree with it yet: the consistency check decides."""
 
 
 class LoopLayer(enum.StrEnum):
@@ -43,8 +53,28 @@ class LoopLayer(enum.StrEnum):
     MAHALANOBIS = "mahalanobis"
     PCM = "pcm"
     POST_CHECK = "post_check"
+    CONSISTENCY = "consistency"
+    """The check of every measured loop against all the others (a refinement's): retracts and reinstates."""
     NONE = "none"
     """Accepted with every rejection layer switched off."""
+
+
+@dataclass
+class Oriented:
+    """A loop as every decision sees it: from its newer keyframe to its older one, whichever way it was written.
+
+    Newer is the keyframe that reached the backend later. Reversing a measurement is exact (see
+    :func:`gates.reversed_measurement`), so a decision cannot depend on the direction a front-end chose.
+    """
+
+    robot_new: str
+    id_new: int
+    key_new: int
+    robot_old: str
+    id_old: int
+    key_old: int
+    T_new_old: gtsam.Pose3
+    cov: np.ndarray
 
 
 @dataclass
@@ -66,6 +96,8 @@ class Loop:
     reason: str = ""
     numbers: dict[str, float] = field(default_factory=dict)
     record_id: int = -1
+    oriented: Oriented | None = None
+    """Set once the loop has a measurement."""
 
     def decide(self, status: LoopStatus, layer: LoopLayer, reason: str) -> Loop:
         self.status, self.layer, self.reason = status, layer, reason
@@ -77,7 +109,7 @@ class EstimateView(Protocol):
 
     def has_key(self, key: int) -> bool: ...
     def pose(self, key: int) -> gtsam.Pose3: ...
-    def marginal_covariance(self, key: int) -> np.ndarray: ...
+    def joint_marginal_covariance(self, key_a: int, key_b: int) -> np.ndarray: ...
 
 
 @dataclass
@@ -88,16 +120,27 @@ class _Step:
 
 
 class LoopCloser:
-    def __init__(self, cfg: LoopConfig):
+    def __init__(self, cfg: LoopConfig, hold_groups: bool = False):
+        """``hold_groups``: what PCM lets through waits for the consistency check (see :meth:`_pass`)."""
         self.cfg = cfg
+        self.hold_groups = hold_groups
         self.index = DescriptorIndex()
         self.features: dict[tuple[str, int], FeatureSet] = {}
         self.loops: list[Loop] = []
         self._waiting: list[Loop] = []  # proposed, not yet gated (an end has no estimate yet)
         self._pool: list[Loop] = []  # gated, waiting for consistent company (PCM)
-        self._accepted: list[Loop] = []
+        self.pooled = 0
+        """How many loops have entered the pool: news for the consistency check, which weighs them too (a lone
+        loop at the end of a recording would otherwise wait for company that never comes)."""
+        self._pool_changed = False
+        self._pairs: dict[tuple[int, int], bool | None] = {}  # PCM verdicts between pooled loops, by loop ids
+        self._votes: dict[int, tuple[int, ...]] = {}  # pooled loop -> the accepted neighbours it was last tested with
+        # Accepted loops per (newer robot, older robot), sorted by the newer end: PCM's neighbours are a bisect away.
+        self._accepted: dict[tuple[str, str], list[Loop]] = {}
         self._odometry: dict[tuple[str, int], _Step] = {}  # (robot, from_id) -> next step of its chain
         self._latest: dict[str, int] = {}  # newest keyframe id per robot
+        self._arrival: dict[tuple[str, int], int] = {}  # (robot, id) -> order in which keyframes arrived
+        self._chain: dict[tuple[str, int], tuple[int, gtsam.Pose3, np.ndarray]] = {}  # see _extend_chain
         self._pcm_threshold = gates.chi2_threshold(cfg.pcm_p)
         self._gate_threshold = gates.chi2_threshold(cfg.mahalanobis_p)
 
@@ -115,6 +158,7 @@ class LoopCloser:
     ) -> list[Loop]:
         """Index the keyframe, query its places, verify each match; returns the loops it proposed."""
         self._latest[robot] = max(kf_id, self._latest.get(robot, kf_id))
+        self._arrival.setdefault((robot, kf_id), len(self._arrival))
         if features is not None:
             self.features[(robot, kf_id)] = features
         if descriptor is None:
@@ -140,12 +184,52 @@ class LoopCloser:
         loop = Loop(len(self.loops), LoopSource.FRONTEND, robot_from, id_from, robot_to, id_to, key_from, key_to,
                     T, np.asarray(cov, dtype=float).reshape(6, 6), origin)  # fmt: skip
         self.loops.append(loop)
+        self._orient(loop)
         self._waiting.append(loop)
         return loop
 
     def note_odometry(self, robot: str, from_id: int, to_id: int, T: gtsam.Pose3, cov: np.ndarray) -> None:
         if to_id > from_id:
-            self._odometry[(robot, from_id)] = _Step(to_id, T, np.asarray(cov, dtype=float).reshape(6, 6))
+            cov = np.asarray(cov, dtype=float).reshape(6, 6)
+            self._odometry[(robot, from_id)] = _Step(to_id, T, cov)
+            self._extend_chain(robot, from_id, to_id, T, cov)
+
+    def _extend_chain(self, robot: str, from_id: int, to_id: int, T: gtsam.Pose3, cov: np.ndarray) -> None:
+        """Prefix sums of the odometry chain's covariance, for :meth:`_chain_covariance`.
+
+        Per keyframe along a chain: the composed odometry T_0k from the chain's start and the covariance of that
+        composition as a left (start-frame) perturbation, W_0k = sum of Ad(T_0,i+1) C_i Ad(T_0,i+1)^T. Steps add
+        up in that frame, so the chain between any two of its keyframes costs two lookups.
+        """
+        if (robot, to_id) in self._chain:
+            return  # a second odometry edge into the same keyframe (a graph file that is not a chain)
+        start = self._chain.get((robot, from_id))
+        if start is None:
+            start = (from_id, gtsam.Pose3(), np.zeros((6, 6)))  # a new chain begins at from_id
+            self._chain[(robot, from_id)] = start
+        chain, T_0a, W_0a = start
+        T_0b = T_0a.compose(T)
+        A = T_0b.AdjointMap()
+        self._chain[(robot, to_id)] = (chain, T_0b, W_0a + A @ cov @ A.T)
+
+    def _chain_covariance(self, o: Oriented) -> np.ndarray | None:
+        """Covariance of T_new_old from the odometry chain between the two keyframes alone, or None.
+
+        Other measurements can only lower the relative uncertainty, so this bounds the joint marginal's from above
+        (up to linearization): a loop that fails the gate even with it fails it for certain, at the cost of two
+        lookups instead of a joint marginal (50-500 ms between far poses of sphere2500).
+        """
+        if o.robot_new != o.robot_old:
+            return None
+        a, b = self._chain.get((o.robot_new, o.id_old)), self._chain.get((o.robot_new, o.id_new))
+        if a is None or b is None or a[0] != b[0]:
+            return None
+        (_, T_0x, W_0x), (_, T_0y, W_0y) = (a, b) if o.id_old < o.id_new else (b, a)
+        A = T_0y.inverse().AdjointMap()
+        C_xy = A @ (W_0y - W_0x) @ A.T  # of T_xy, in the frame of y (the later keyframe along the chain)
+        if o.id_old < o.id_new:  # the chain ran old -> new: T_new_old is its inverse
+            return gates.inverse_covariance(T_0x.between(T_0y), C_xy)
+        return C_xy
 
     def _verified(self, source, robot_from, id_from, key_from, robot_to, id_to, key_to, origin) -> Loop:
         loop = Loop(len(self.loops), source, robot_from, id_from, robot_to, id_to, key_from, key_to, None, None, origin)
@@ -161,10 +245,25 @@ class LoopCloser:
             return loop.decide(LoopStatus.REJECTED, LoopLayer.VERIFICATION, f"{v.method.value}: {v.reason}")
         loop.T_from_to = gtsam.Pose3(v.T_query_match)
         loop.covariance = v.covariance
+        self._orient(loop)
         self._waiting.append(loop)
         return loop
 
+    def _orient(self, lp: Loop) -> None:
+        a = self._arrival.get((lp.robot_from, lp.id_from), lp.id_from)
+        b = self._arrival.get((lp.robot_to, lp.id_to), lp.id_to)
+        if a >= b:
+            lp.oriented = Oriented(lp.robot_from, lp.id_from, lp.key_from, lp.robot_to, lp.id_to, lp.key_to,
+                                   lp.T_from_to, lp.covariance)  # fmt: skip
+        else:
+            T, cov = gates.reversed_measurement(lp.T_from_to, lp.covariance)
+            lp.oriented = Oriented(lp.robot_to, lp.id_to, lp.key_to, lp.robot_from, lp.id_from, lp.key_from, T, cov)
+
     # -- decisions (commit time) --------------------------------------------------------------------------
+
+    def decidable(self, view: EstimateView) -> bool:
+        """Whether :meth:`decide` has a loop to gate now (both its ends have estimates)."""
+        return any(view.has_key(lp.key_from) and view.has_key(lp.key_to) for lp in self._waiting)
 
     def decide(self, view: EstimateView, same_frame=lambda robot_a, robot_b: True) -> list[Loop]:
         """Gate every waiting loop whose ends have estimates; returns the loops decided now (either way).
@@ -180,47 +279,143 @@ class LoopCloser:
         self._waiting = [lp for lp in self._waiting if lp.loop_id not in ready_ids]
         fresh: list[Loop] = []
         for lp in ready:
-            if self.cfg.mahalanobis and same_frame(lp.robot_from, lp.robot_to):
-                Ta, Tb = view.pose(lp.key_from), view.pose(lp.key_to)
-                T_est = Ta.between(Tb)
-                cov_est = gates.relative_covariance(
-                    T_est, view.marginal_covariance(lp.key_from), view.marginal_covariance(lp.key_to)
-                )
-                d2 = gates.gate_d2(lp.T_from_to, lp.covariance, T_est, cov_est)
-                lp.numbers["mahalanobis_d2"] = d2
-                if d2 > self._gate_threshold:
-                    reason = f"d2 {d2:.1f} > {self._gate_threshold:.1f} against the current estimate"
-                    decided.append(lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason))
-                    continue
+            o = lp.oriented
+            if self.cfg.mahalanobis and same_frame(o.robot_new, o.robot_old) and self._gate(view, lp):
+                decided.append(lp)
+                continue
             if not self.cfg.pcm:
-                decided.append(self._accept(lp, LoopLayer.NONE if not self.cfg.mahalanobis else LoopLayer.MAHALANOBIS))
+                layer = LoopLayer.MAHALANOBIS if self.cfg.mahalanobis else LoopLayer.NONE
+                decided.append(self._pass(lp, layer, "passed"))
                 continue
             fresh.append(lp)
         if self.cfg.pcm:
-            self._pool.extend(fresh)
+            if fresh:
+                self._pool.extend(fresh)
+                self.pooled += len(fresh)
+                self._pool_changed = True
             decided += self._run_pcm(view)
         return decided
 
+    def _gate(self, view: EstimateView, lp: Loop) -> bool:
+        """The Mahalanobis gate; True when it decided the loop (accepted or rejected), False to pass it on.
+
+        A loop the estimate already agrees with within the loop's own covariance needs no more: adding the
+        estimate's uncertainty only widens the test (the innovation covariance is never smaller than the
+        measurement's), and PCM's company is a weaker test than agreeing with the whole map. Most true loops
+        end here without a marginal. The others are judged with the joint marginal of their two poses.
+        """
+        o = lp.oriented
+        T_est = view.pose(o.key_new).between(view.pose(o.key_old))
+        d2 = gates.residual_d2(o.T_new_old, o.cov, T_est)
+        lp.numbers["residual_d2"] = d2
+        if d2 <= self._gate_threshold:
+            self._accept(lp, LoopLayer.MAHALANOBIS, f"agrees with the estimate within its own covariance (d2 {d2:.2f})")
+            return True
+        chain = self._chain_covariance(o)
+        if chain is not None:
+            d2 = gates.gate_d2(o.T_new_old, o.cov, T_est, chain)
+            lp.numbers["chain_d2"] = d2
+            if d2 > CHAIN_MARGIN * self._gate_threshold:
+                reason = (
+                    f"d2 {d2:.1f} > {CHAIN_MARGIN:g} x {self._gate_threshold:.1f} against the current estimate even"
+                    " with the odometry chain's uncertainty"
+                )
+                lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason)
+                return True
+            span = abs(o.id_new - o.id_old)
+            if 0 < self.cfg.joint_gate_max_span < span:
+                # Far apart along one chain: the joint marginal costs a path through the Bayes tree (up to half a
+                # second on sphere2500), and the loop waits for PCM and the consistency check either way.
+                lp.numbers["joint_skipped_span"] = float(span)
+                return False
+        try:
+            joint = view.joint_marginal_covariance(o.key_new, o.key_old)
+        except RuntimeError as exc:  # an ill-conditioned marginal: leave the loop to PCM and the consistency check
+            lp.numbers["mahalanobis_failed"] = 1.0
+            log.debug("joint marginal failed for loop %d: %s", lp.loop_id, str(exc).strip().splitlines()[:1])
+            return False
+        d2 = gates.gate_d2(o.T_new_old, o.cov, T_est, gates.relative_covariance(T_est, joint))
+        lp.numbers["mahalanobis_d2"] = d2
+        if d2 > self._gate_threshold:
+            reason = f"d2 {d2:.1f} > {self._gate_threshold:.1f} against the current estimate (joint marginal)"
+            lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason)
+            return True
+        return False
+
+    def _pass(self, lp: Loop, layer: LoopLayer, reason: str) -> Loop:
+        """A loop the layers let through: accepted, or with ``hold_groups`` held for the consistency check.
+
+        Whatever gets this far disagrees with the estimate (it failed the gate's first test): it closes a drift,
+        or it is false, and PCM's company cannot tell which when the false loops come in consistent groups or the
+        covariances are loose (a false loop next to true ones passes their cycle test). Let into the live map, a
+        false loop bends it, and the gate then refuses the true loops that follow; only the whole graph tells.
+        """
+        if self.hold_groups:
+            return lp.decide(LoopStatus.HELD, layer, f"{reason}; held for the consistency check")
+        return self._accept(lp, layer, reason)
+
     def _accept(self, lp: Loop, layer: LoopLayer, reason: str = "passed") -> Loop:
-        self._accepted.append(lp)
+        o = lp.oriented
+        bisect.insort(self._accepted.setdefault((o.robot_new, o.robot_old), []), lp, key=lambda x: x.oriented.id_new)
         return lp.decide(LoopStatus.ACCEPTED, layer, reason)
 
+    def _unaccept(self, lp: Loop) -> None:
+        o = lp.oriented
+        group = self._accepted.get((o.robot_new, o.robot_old), [])
+        self._accepted[(o.robot_new, o.robot_old)] = [x for x in group if x.loop_id != lp.loop_id]
+
     def reject_after_update(self, loops: list[Loop], reason: str) -> None:
-        ids = {lp.loop_id for lp in loops}
-        self._accepted = [lp for lp in self._accepted if lp.loop_id not in ids]
         for lp in loops:
+            self._unaccept(lp)
             lp.decide(LoopStatus.REJECTED, LoopLayer.POST_CHECK, reason)
+
+    # -- the consistency check's verdicts ----------------------------------------------------------------
+
+    def measured(self) -> list[Loop]:
+        """What the consistency check weighs: loops with a measurement, decided or waiting for PCM's company (a
+        lone loop closing a drift would otherwise wait until keyframes pass its window, or the session ends)."""
+        pooled = {lp.loop_id for lp in self._pool}
+        return [
+            lp
+            for lp in self.loops
+            if lp.oriented is not None and (lp.status is not LoopStatus.PENDING or lp.loop_id in pooled)
+        ]
+
+    def retract(self, lp: Loop, reason: str) -> None:
+        """Out of the graph (or, for a held loop, refused)."""
+        self._unaccept(lp)
+        lp.numbers["retractions"] = lp.numbers.get("retractions", 0.0) + (lp.status is LoopStatus.ACCEPTED)
+        lp.decide(LoopStatus.REJECTED, LoopLayer.CONSISTENCY, reason)
+
+    def reinstate(self, lp: Loop, reason: str) -> None:
+        """Into the graph: a refused loop the check finds consistent, a held or a pooled one it confirms."""
+        lp.numbers["reinstatements"] = lp.numbers.get("reinstatements", 0.0) + 1
+        if lp.status is LoopStatus.PENDING:
+            self._pool = [x for x in self._pool if x.loop_id != lp.loop_id]
+            self._votes.pop(lp.loop_id, None)
+        self._accept(lp, LoopLayer.CONSISTENCY, reason)
 
     # -- pairwise consistency -----------------------------------------------------------------------------
 
-    def _comparable(self, a: Loop, b: Loop) -> bool:
-        w = self.cfg.pcm_window
+    def _near(self, a: Loop, b: Loop) -> bool:
+        """Both ends within the window along their trajectories (same robots on each side)."""
+        oa, ob, w = a.oriented, b.oriented, self.cfg.pcm_window
         return (
-            a.robot_from == b.robot_from
-            and a.robot_to == b.robot_to
-            and abs(a.id_from - b.id_from) <= w
-            and abs(a.id_to - b.id_to) <= w
+            oa.robot_new == ob.robot_new
+            and oa.robot_old == ob.robot_old
+            and abs(oa.id_new - ob.id_new) <= w
+            and abs(oa.id_old - ob.id_old) <= w
         )
+
+    def _neighbours(self, lp: Loop) -> list[Loop]:
+        """The accepted loops nearest to ``lp`` within the window, at most ``pcm_max_votes`` of them."""
+        o, w = lp.oriented, self.cfg.pcm_window
+        group = self._accepted.get((o.robot_new, o.robot_old), [])
+        lo = bisect.bisect_left(group, o.id_new - w, key=lambda x: x.oriented.id_new)
+        hi = bisect.bisect_right(group, o.id_new + w, key=lambda x: x.oriented.id_new)
+        near = [x for x in group[lo:hi] if abs(x.oriented.id_old - o.id_old) <= w]
+        near.sort(key=lambda x: abs(x.oriented.id_new - o.id_new) + abs(x.oriented.id_old - o.id_old))
+        return near[: self.cfg.pcm_max_votes]
 
     def _segment(self, view: EstimateView, robot: str, key_i: int, id_i: int, key_j: int, id_j: int):
         """T_{i j} along ``robot``'s trajectory (from the estimate) and its odometry-compounded covariance."""
@@ -241,23 +436,37 @@ class LoopCloser:
 
     def _consistent(self, view: EstimateView, a: Loop, b: Loop) -> bool | None:
         """None when the pair cannot be compared (no odometry chain between their ends)."""
-        seg_a = self._segment(view, a.robot_from, a.key_from, a.id_from, b.key_from, b.id_from)
-        seg_b = self._segment(view, a.robot_to, b.key_to, b.id_to, a.key_to, a.id_to)
+        oa, ob = a.oriented, b.oriented
+        seg_a = self._segment(view, oa.robot_new, oa.key_new, oa.id_new, ob.key_new, ob.id_new)
+        seg_b = self._segment(view, oa.robot_old, ob.key_old, ob.id_old, oa.key_old, oa.id_old)
         if seg_a is None or seg_b is None:
             return None
-        d2 = gates.cycle_d2(a.T_from_to, a.covariance, seg_a, b.T_from_to, b.covariance, seg_b)
+        d2 = gates.cycle_d2(oa.T_new_old, oa.cov, seg_a, ob.T_new_old, ob.cov, seg_b)
         return d2 <= self._pcm_threshold
+
+    def _pair(self, view: EstimateView, a: Loop, b: Loop) -> bool | None:
+        """PCM verdict between two pooled loops, computed once (a pool's pairs are asked at every commit)."""
+        ids = (min(a.loop_id, b.loop_id), max(a.loop_id, b.loop_id))
+        if ids not in self._pairs:
+            self._pairs[ids] = self._consistent(view, a, b) if self._near(a, b) else None
+        return self._pairs[ids]
 
     def _run_pcm(self, view: EstimateView) -> list[Loop]:
         decided: list[Loop] = []
         # 1. A loop next to accepted ones joins them if most of those agree with it, and is refused if most don't.
         still: list[Loop] = []
         for lp in self._pool:
-            votes = [self._consistent(view, lp, acc) for acc in self._accepted if self._comparable(lp, acc)]
+            near = self._neighbours(lp)
+            ids = tuple(x.loop_id for x in near)
+            if self._votes.get(lp.loop_id) == ids:  # the same neighbours as at the last commit: the same verdict
+                still.append(lp)
+                continue
+            self._votes[lp.loop_id] = ids
+            votes = [self._consistent(view, lp, acc) for acc in near]
             yes, no = sum(v is True for v in votes), sum(v is False for v in votes)
             lp.numbers.update(pcm_agree=yes, pcm_disagree=no)
             if yes > no:
-                decided.append(self._accept(lp, LoopLayer.PCM, f"consistent with {yes} of {yes + no} accepted loops"))
+                decided.append(self._pass(lp, LoopLayer.PCM, f"consistent with {yes} of {yes + no} accepted loops"))
             elif no > yes:
                 reason = f"inconsistent with {no} of {yes + no} accepted loops nearby"
                 decided.append(lp.decide(LoopStatus.REJECTED, LoopLayer.PCM, reason))
@@ -265,13 +474,12 @@ class LoopCloser:
                 still.append(lp)
         self._pool = still
         # 2. Among the rest: the largest mutually consistent group is accepted once it is big enough.
-        if len(self._pool) >= self.cfg.pcm_min_group:
+        if self._pool_changed and len(self._pool) >= self.cfg.pcm_min_group:
             g = nx.Graph()
             g.add_nodes_from(range(len(self._pool)))
             for i in range(len(self._pool)):
                 for j in range(i + 1, len(self._pool)):
-                    a, b = self._pool[i], self._pool[j]
-                    if self._comparable(a, b) and self._consistent(view, a, b):
+                    if self._pair(view, self._pool[i], self._pool[j]):
                         g.add_edge(i, j)
             clique, size = nx.max_weight_clique(g, weight=None)
             if size >= self.cfg.pcm_min_group:
@@ -279,18 +487,24 @@ class LoopCloser:
                 for i in sorted(members):
                     lp = self._pool[i]
                     lp.numbers["pcm_group"] = size
-                    decided.append(self._accept(lp, LoopLayer.PCM, f"in a mutually consistent group of {size}"))
+                    decided.append(self._pass(lp, LoopLayer.PCM, f"in a mutually consistent group of {size}"))
                 self._pool = [lp for i, lp in enumerate(self._pool) if i not in members]
-        # 3. Loops whose neighbourhood has passed without forming a group are refused.
+        self._pool_changed = False
+        # 3. Loops whose neighbourhood has passed without forming a group are refused (judged at the newer end:
+        # a loop arrives with its newer keyframe, and company can only come from keyframes after it).
         still = []
         for lp in self._pool:
-            latest = self._latest.get(lp.robot_from, lp.id_from)
-            if latest - lp.id_from > self.cfg.pcm_window:
+            o = lp.oriented
+            latest = self._latest.get(o.robot_new, o.id_new)
+            if latest - o.id_new > self.cfg.pcm_window:
                 reason = f"no group of {self.cfg.pcm_min_group} consistent loops within {self.cfg.pcm_window} keyframes"
                 decided.append(lp.decide(LoopStatus.REJECTED, LoopLayer.PCM, reason))
             else:
                 still.append(lp)
         self._pool = still
+        live = {lp.loop_id for lp in self._pool}
+        self._pairs = {ids: v for ids, v in self._pairs.items() if ids[0] in live and ids[1] in live}
+        self._votes = {i: v for i, v in self._votes.items() if i in live}
         return decided
 
     def flush(self, view: EstimateView, same_frame=lambda robot_a, robot_b: True) -> list[Loop]:
@@ -299,7 +513,7 @@ class LoopCloser:
         for lp in self._pool + self._waiting:
             reason = "session ended before a consistent group formed"
             decided.append(lp.decide(LoopStatus.REJECTED, LoopLayer.PCM, reason))
-        self._pool, self._waiting = [], []
+        self._pool, self._waiting, self._pairs, self._votes = [], [], {}, {}
         return decided
 
     @property

@@ -53,6 +53,16 @@ class RefinementEntry(msgspec.Struct, tag="refine"):
     """(N, 7) float64 [x y z qx qy qz qw]."""
     final_error: float
     initialization: str
+    retracted: list[int] = []
+    """Loop ids the consistency check took out of the graph with this result..."""
+    reinstated: list[int] = []
+    """...and loop ids it put back (with new records, in this order)."""
+    decision_d2: list[float] = []
+    """Residual d2 of each retracted then reinstated loop at the check's solution (for the decisions' reasons)."""
+    checked_loops: int = 0
+    """How many loops the check weighed."""
+    check_limit: float = 0.0
+    """The check's outlier threshold on residual d2."""
 
 
 Entry = MessageEntry | CommitEntry | RefinementEntry

@@ -83,7 +83,8 @@ def test_a_loop_50_m_wrong_is_rejected_and_the_estimate_is_unchanged(gated):
     without = run(gated, gt, {})
     (lp,) = with_wrong.loops.loops
     assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.MAHALANOBIS
-    assert lp.numbers["mahalanobis_d2"] > 100
+    # Refused by the odometry chain's bound (an upper bound of the relative uncertainty), before any marginal.
+    assert lp.numbers["chain_d2"] > 100 and "mahalanobis_d2" not in lp.numbers
     assert not [r for r in with_wrong.core.records if r.kind is FactorKind.LOOP]
     a, b = with_wrong.core.estimate(), without.core.estimate()
     assert max(a.atPose3(k).localCoordinates(b.atPose3(k)).__abs__().max() for k in a.keys()) < 1e-9

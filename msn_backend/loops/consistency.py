@@ -1,0 +1,359 @@
+"""The consistency check: every measured loop weighed against all the others and the odometry.
+
+The incremental layers judge a loop against the estimate of the moment. A false loop that got in bends that
+estimate, and the true loops that come after it then look wrong to the gate; a true loop refused for want of
+company stays refused. This check looks at the whole graph at once: which set of loops, solved together with the
+odometry, explains the measurements best, by truncated least squares (the odometry in full, each loop up to the
+price of calling it an outlier)? Sets are proposed by the live graph, by the live graph with the loops the layers
+let through, by robust solves (DCS, dynamic covariance scaling) from two starts and by all loops at once, then grown
+to what agrees with their solutions and pruned of loops that agree only barely (see :func:`check`). The caller
+turns the winning set into retractions and reinstatements.
+
+Pure core: records in, values and indices out. It runs in the refinement worker (and at the end of a session).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import msgspec
+import numpy as np
+
+from factors.builders import graph_from_records, pose3_from_msg
+from factors.records import FactorRecord, RobustKernelKind
+from msn_backend.loops import gates
+
+OUTLIER_COST = 2.0
+"""Declaring a loop an outlier costs this many times the threshold on d2 (half of it in GTSAM error units)."""
+ADD_TRIALS = 10
+"""Proposed loops the winning set disagrees with that are tried one by one (most plausible first)."""
+PRUNE_TRIALS = 2
+PRUNE_SHARE = 0.5
+"""A loop in a proposal's set with d2 above this share of the threshold agrees only barely (see check)."""
+BORDERLINE = 20.0
+"""Loops left out with a residual d2 up to this many times the threshold get the exact innovation test."""
+ABANDON = 1.5
+"""A proposal whose cost is this many times the best one's so far is not refined further."""
+PROPOSAL = 30
+"""Iterations of each solve while proposals are compared."""
+TRIAL = 10
+"""Iterations of a trial (one loop more, from a converged solution)."""
+START = 25
+"""Iterations of a start's solve: it only has to find the basin (with hundreds of conflicting loops, a solve to
+convergence took minutes on CSAIL); the proposal's own solves finish the job."""
+CLASSIFY_ROUNDS = 4
+"""Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
+
+
+@dataclass
+class Verdict:
+    values: gtsam.Values
+    """The plain least-squares solve over ``base`` and the inliers (without their robust kernels)."""
+    inliers: list[int]
+    """Indices into the candidates."""
+    d2: list[float]
+    """Each candidate's squared Mahalanobis residual at ``values`` (its own covariance, no kernel)."""
+    limit: float
+    """The classification's threshold on ``d2`` (:func:`threshold`)."""
+    start: str
+    """Which proposal won: live, live_proposed, robust_estimate, robust_odometry or all."""
+    consensus: float
+    """How many candidates agree with ``values``."""
+    attempts: dict[str, str] = field(default_factory=dict)
+    """Per proposal: how many loops agree with it and its cost, or why it failed."""
+    iterations: int = 0
+    duration_s: float = 0.0
+
+
+class ConsistencyError(RuntimeError):
+    pass
+
+
+FENCE_QUANTILE = 90.0
+FENCE_MIN_LOOPS = 10
+"""Fewer plausible loops than this measure no scale: the chi-square limit alone decides."""
+
+
+def threshold(d2: list[float] | np.ndarray, limit: float, fence: float) -> float:
+    """Residual d2 above which a loop disagrees: ``limit``, or less where the loops' own scale says so.
+
+    ``limit`` is a chi-square quantile: beyond it a loop disagrees with its own covariance. Front-ends often
+    overstate covariances (the true loops of M3500, intel and CSAIL sit at d2 ~ 0.02-0.08 at the optimum, a
+    hundredth of what chi-square expects), and then a false loop hides under the limit: on intel one such loop
+    put a quarter on the error of the whole map. So the limit is also capped at ``fence`` times the 90th
+    percentile of the plausible loops' d2. At the optimum of the field's graphs the largest true residual is 2.3
+    (smallGrid3D) to 39.7 (parking-garage) times that percentile; false loops of the Vertigo benchmark start at
+    3.3 (a local one on M3500 that nearly is a true loop) and mostly far above 10.
+    """
+    d2 = np.asarray(d2, dtype=float)
+    plausible = d2[d2 <= limit]
+    if fence <= 0 or plausible.size < FENCE_MIN_LOOPS:
+        return limit
+    return float(min(limit, fence * np.percentile(plausible, FENCE_QUANTILE)))
+
+
+def residual_d2(record: FactorRecord, values: gtsam.Values) -> float:
+    a, b = record.keys
+    T_est = values.atPose3(a).between(values.atPose3(b))
+    return gates.residual_d2(pose3_from_msg(record.measurement), np.reshape(record.covariance, (6, 6)), T_est)
+
+
+def lm(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    max_iterations: int,
+    relative_error_tol: float,
+    deadline: float = float("inf"),
+) -> tuple[gtsam.Values, int]:
+    """Levenberg-Marquardt, one iteration at a time so that a time budget can stop it between two."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_error_tol)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    error = opt.error()
+    for _ in range(max_iterations):
+        opt.iterate()
+        new = opt.error()
+        done = error - new <= relative_error_tol * error or new <= 0.0
+        error = new
+        if done or time.perf_counter() > deadline:
+            break
+    return opt.values(), opt.iterations()
+
+
+@dataclass
+class _Proposal:
+    name: str
+    inliers: list[int]
+    values: gtsam.Values
+    d2: list[float]
+    """What classifies: each candidate's residual d2, a borderline outsider's replaced by its innovation d2."""
+    limit: float
+    base_error: float
+    """GTSAM error of the base (odometry, priors, anchors) at ``values``."""
+    residual: list[float]
+    """What costs: each candidate's residual d2 at ``values``. The innovation d2 is smaller (it allows for where
+    the rest of the graph is uncertain); priced at it, leaving a true loop out came out cheaper than the optimum
+    with it (smallGrid3D: two true loops out at 517.47 against the full optimum's 517.93)."""
+
+    @property
+    def agreeing(self) -> int:
+        """How many candidates agree with the solution (in the set or not)."""
+        return sum(v <= self.limit for v in self.d2)
+
+    @property
+    def cost(self) -> float:
+        """Truncated least squares over everything: the base in full, each loop up to ``OUTLIER_COST`` times the
+        threshold (what calling it an outlier costs).
+
+        Counting agreeing loops alone is fooled by a map bent to satisfy a few false loops while the true ones
+        still agree within loose covariances (CSAIL: three more loops agreed, at 20 times the odometry strain).
+        Pricing an outlier at the threshold itself is fooled the other way: 19 true loops closing a drift that
+        the odometry's covariance does not cover cost less as outliers than the strain of closing them.
+        """
+        cap = OUTLIER_COST * self.limit
+        return self.base_error + 0.5 * float(np.minimum(self.residual, cap).sum())
+
+
+def check(
+    base: list[FactorRecord],
+    candidates: list[FactorRecord],
+    accepted: list[bool],
+    initial: gtsam.Values,
+    proposed: list[bool] | None = None,
+    phi: float = 1.0,
+    limit: float = 22.46,
+    fence: float = 50.0,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-7,
+    budget_s: float = float("inf"),
+) -> Verdict:
+    """Classify ``candidates`` (loop records) against ``base`` (everything else) and each other.
+
+    ``accepted`` marks the candidates the live graph has, ``proposed`` those the incremental layers let through
+    but did not add (held for this check, waiting for or refused by PCM for want of company); ``initial`` holds
+    every key. The starts: the plain solve of the live set; that of the live set with the proposed loops (a loop
+    that closes a drift alone passes no other test: the residual of a loop left out is that of its innovation);
+    that of all candidates; and robust solves (DCS, ``phi``) from the estimate and from the loop-free optimum. At
+    each, the loops that agree (d2 under :func:`threshold` of ``limit`` and ``fence``, one threshold for all) make a
+    proposal: the plain solve over ``base`` and them, grown to what agrees with it and pruned of what agrees only
+    barely while its cost (:attr:`_Proposal.cost`) falls. The lowest cost wins, the live set on a tie. A robust
+    solve alone would not do: DCS treats a loop whose closure strains the odometry more than about ``phi`` as an
+    outlier, true or not (one such loop of CSAIL, ignored, leaves the map 50 times the optimum's error).
+    Raises :class:`ConsistencyError` when no proposal could be solved.
+    """
+    t0 = time.perf_counter()
+    deadline = t0 + budget_s
+    attempts: dict[str, str] = {}
+    iterations = 0
+    # Every solve here is plain least squares over the set it tries, the objective its cost is measured with; a
+    # loop's robust kernel is the live graph's insurance, not part of the question which loops are right.
+    candidates = [msgspec.structs.replace(r, kernel=RobustKernelKind.NONE, kernel_param=0.0) for r in candidates]
+
+    def lm_of(records: list[FactorRecord], start: gtsam.Values, cap: int = max_iterations) -> gtsam.Values:
+        nonlocal iterations
+        if time.perf_counter() > deadline:
+            raise RuntimeError("skipped: out of the check's time budget")
+        values, n = lm(graph_from_records(records), start, min(cap, max_iterations), relative_error_tol, deadline)
+        iterations += n
+        return values
+
+    def residuals(values: gtsam.Values) -> list[float]:
+        return [residual_d2(r, values) for r in candidates]
+
+    base_graph = graph_from_records(base)
+
+    def innovations(inliers: list[int], values: gtsam.Values, d2: list[float], t: float) -> list[float]:
+        """``d2`` with the borderline loops left out judged by their innovation (its covariance from the joint
+        marginal of their poses): a true loop left out disagrees by more than its own covariance allows when the
+        rest of the graph is uncertain where it connects. Gross outliers (beyond ``BORDERLINE`` times ``t``) keep
+        their residual, which only understates it; a joint marginal costs 1-25 ms on the field's graphs.
+
+        Only where the covariances are honest (the fence does not bind): overstated, they overstate the
+        estimate's uncertainty as much, and the innovation test then lets false loops by the dozen through
+        (intel and CSAIL with 500 false loops).
+        """
+        if t < limit:
+            return d2
+        inside = set(inliers)
+        border = [i for i, v in enumerate(d2) if i not in inside and t < v <= BORDERLINE * t]
+        if not border:
+            return d2
+        try:
+            marginals = gtsam.Marginals(graph_from_records(base + [candidates[i] for i in inliers]), values)
+        except RuntimeError:
+            return d2
+        out = list(d2)
+        for i in border:
+            r = candidates[i]
+            a, b = r.keys
+            try:
+                joint = marginals.jointMarginalCovariance([a, b]).fullMatrix()
+            except RuntimeError:
+                continue
+            T_est = values.atPose3(a).between(values.atPose3(b))
+            cov = np.reshape(r.covariance, (6, 6))
+            out[i] = gates.gate_d2(pose3_from_msg(r.measurement), cov, T_est, gates.relative_covariance(T_est, joint))
+        return out
+
+    # Where each proposal starts: its solution, and the d2 of every candidate there.
+    starts: list[tuple[str, gtsam.Values, list[float]]] = []
+
+    def attempt(name: str, make) -> None:
+        try:
+            values = make()
+            starts.append((name, values, residuals(values)))
+        except RuntimeError as exc:
+            attempts[name] = f"failed: {_first_line(exc)}"
+
+    live = [i for i, a in enumerate(accepted) if a]
+    attempt("live", lambda: lm_of(base + [candidates[i] for i in live], initial))
+    if starts and all(accepted) and max(starts[0][2], default=0.0) <= threshold(starts[0][2], limit, fence):
+        _, values, d2 = starts[0]  # every loop is in and agrees: nothing to settle
+        attempts["live"] = f"{len(candidates)} of {len(candidates)} loops agree"
+        return Verdict(values, live, d2, threshold(d2, limit, fence), "live", float(len(live)), attempts,
+                       iterations, time.perf_counter() - t0)  # fmt: skip
+    more = [i for i, p in enumerate(proposed or []) if p and not accepted[i]]
+    if more:
+        attempt("live_proposed", lambda: lm_of(base + [candidates[i] for i in sorted(live + more)], initial, START))
+    robust = base + [msgspec.structs.replace(r, kernel=RobustKernelKind.DCS, kernel_param=phi) for r in candidates]
+    attempt("robust_estimate", lambda: lm_of(robust, initial, START))
+    # The loop-free optimum: where the odometry alone puts every pose (a tree solves exactly).
+    attempt("robust_odometry", lambda: lm_of(robust, lm_of(base, initial), START))
+    # Every loop at once, each with the weight it was sent with: the majority pulls the solution its way, which is
+    # how true loops refused against a map that a false one had bent (the gate refuses them all then) win back.
+    attempt("all", lambda: lm_of(base + candidates, initial, START))
+    if not starts:
+        raise ConsistencyError(f"no start could be solved: {attempts}")
+    # One scale for all: the least bent solution's. A solution bent by false loops inflates every residual, and
+    # judged by its own spread it would pass them all.
+    t = min(threshold(d2, limit, fence) for _, _, d2 in starts)
+
+    def solved(name: str, inliers: list[int], start: gtsam.Values, cap: int = PROPOSAL) -> _Proposal:
+        values = lm_of(base + [candidates[i] for i in inliers], start, cap)
+        residual = residuals(values)
+        d2 = innovations(inliers, values, residual, t)
+        return _Proposal(name, inliers, values, d2, t, base_graph.error(values), residual)
+
+    def start_cost(values: gtsam.Values, d2: list[float]) -> float:
+        return base_graph.error(values) + 0.5 * float(np.minimum(d2, OUTLIER_COST * t).sum())
+
+    proposals: list[_Proposal] = []
+    seen: set[tuple[int, ...]] = set()
+    starts.sort(key=lambda s: start_cost(s[1], s[2]))  # the most promising first; stable: the live set on ties
+    for name, values, d2 in starts:
+        best: _Proposal | None = None
+        inliers = [i for i, v in enumerate(d2) if v <= t]
+        if tuple(inliers) in seen:  # two starts that agree on the set make the same proposal
+            attempts[name] = "same set as an earlier proposal"
+            continue
+        seen.add(tuple(inliers))
+        started = time.perf_counter()
+        try:
+            for _ in range(CLASSIFY_ROUNDS):  # grow: what agrees with this solution, next
+                prop = solved(name, inliers, best.values if best else values)
+                if proposals and prop.cost > ABANDON * min(p.cost for p in proposals):
+                    best = prop  # far behind a proposal already made: not worth its solves
+                    break
+                if best is not None and prop.cost >= best.cost:
+                    break
+                best = prop
+                inliers = [i for i, v in enumerate(prop.d2) if v <= t]
+                if inliers == prop.inliers or time.perf_counter() > deadline:
+                    break
+            behind = bool(proposals) and best is not None and best.cost > ABANDON * min(p.cost for p in proposals)
+            for _ in range(PRUNE_TRIALS if t < limit and not behind else 0):
+                # Prune: where covariances are overstated (the fence binds), a loop that agrees only barely may be
+                # a false one holding the solution where true ones cannot agree. Out it goes while the cost falls.
+                # With honest covariances, d2 up to the limit is what true loops have.
+                if best is None or time.perf_counter() > deadline:
+                    break
+                marginal = [i for i in best.inliers if best.d2[i] > PRUNE_SHARE * t]
+                if not marginal:
+                    break
+                fewer = solved(name, [i for i in best.inliers if i not in marginal], best.values)
+                regrown = solved(
+                    name, [i for i, v in enumerate(fewer.d2) if v <= t and i not in marginal], fewer.values
+                )
+                if regrown.cost >= best.cost:
+                    break
+                best = regrown
+        except RuntimeError as exc:
+            attempts[name] = f"failed: {_first_line(exc)}"
+        if best is not None:
+            attempts[name] = (
+                f"{best.agreeing} of {len(candidates)} loops agree, cost {best.cost:.6g}"
+                f" ({time.perf_counter() - started:.2f} s)"
+            )
+            proposals.append(best)
+    if not proposals:
+        raise ConsistencyError(f"no proposal could be solved: {attempts}")
+    best = min(proposals, key=lambda p: p.cost)  # the first of equals: the live set
+    # Trials: a loop the layers let through that no proposal could agree with may close a drift alone (its
+    # residual left out is its whole innovation, and DCS ignores it). Each goes in if the cost falls with it.
+    trials = sorted((i for i in more if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]
+    started = time.perf_counter()
+    for i in trials:
+        if time.perf_counter() > deadline:
+            break
+        try:
+            tried = solved(best.name, sorted(best.inliers + [i]), best.values, TRIAL)
+        except RuntimeError:
+            continue
+        if tried.cost < best.cost:
+            best = tried
+    if trials:
+        attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
+    try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)
+        best = solved(best.name, best.inliers, best.values, max_iterations)
+    except RuntimeError as exc:
+        attempts["final"] = f"failed: {_first_line(exc)}"
+    return Verdict(best.values, best.inliers, best.d2, t, best.name, float(best.agreeing), attempts,
+                   iterations, time.perf_counter() - t0)  # fmt: skip
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -1,0 +1,57 @@
+"""The consistency check alone (pure core: records in, a verdict out)."""
+
+import gtsam
+import numpy as np
+
+from factors.builders import between_record, msg_from_pose3, prior_record
+from factors.records import FactorKind
+from msn_backend.loops import consistency
+
+COV = np.diag([1e-4] * 3 + [1e-2] * 3)
+ODO_COV = np.diag([1e-8] * 3 + [1e-6] * 3)
+
+
+def lap(n=60, radius=10.0):
+    """Ground truth of one lap, its exact odometry records and the dead-reckoned values."""
+    gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([radius * np.sin(2 * np.pi * i / n),
+          radius * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
+    base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
+    for i in range(1, n):
+        base.append(between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), ODO_COV))
+    values = gtsam.Values()
+    for i, T in enumerate(gt):
+        values.insert(i, T)
+    return gt, base, values
+
+
+def loop(rid, a, b, T):
+    return between_record(rid, FactorKind.LOOP, a, b, msg_from_pose3(T), COV)
+
+
+def test_threshold_is_the_limit_unless_the_loops_own_scale_is_far_smaller():
+    calibrated = np.random.default_rng(0).chisquare(6, 200)
+    assert consistency.threshold(calibrated, limit=22.46, fence=50.0) == 22.46
+    overstated = calibrated / 100.0  # covariances 100 times too large
+    t = consistency.threshold(overstated, limit=22.46, fence=50.0)
+    assert t == 50.0 * np.percentile(overstated, 90) < 22.46
+    assert consistency.threshold(overstated[:5], limit=22.46, fence=50.0) == 22.46  # too few to measure a scale
+    assert consistency.threshold(overstated, limit=22.46, fence=0.0) == 22.46
+
+
+def test_a_clean_set_is_kept_whole_by_the_live_proposal():
+    gt, base, values = lap()
+    loops = [loop(100 + k, 55 + k, k, gt[55 + k].between(gt[k])) for k in range(5)]
+    v = consistency.check(base, loops, [True] * 5, values)
+    assert v.inliers == list(range(5)) and v.start == "live"
+
+
+def test_a_false_loop_the_live_graph_has_is_left_out_and_refused_true_ones_come_back():
+    gt, base, values = lap()
+    true = [loop(100 + k, 55 + k, k, gt[55 + k].between(gt[k])) for k in range(5)]
+    false = loop(200, 40, 10, gt[40].between(gt[10]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([2.0, 0.0, 0.0]))))
+    # The live graph holds the false loop and refused the true ones (as a gate would against the bent map).
+    v = consistency.check(base, true + [false], [False] * 5 + [True], values)
+    assert v.inliers == list(range(5)), v.attempts
+    assert v.d2[5] > v.limit
+    for k in range(60):
+        assert v.values.atPose3(k).equals(gt[k], 1e-6)

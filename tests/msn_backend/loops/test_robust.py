@@ -1,0 +1,271 @@
+"""False loops that must not bend the map, end to end through the Backend (real GTSAM, no transport).
+
+Each test is one cause the robust-SLAM benchmark found: the gate's joint covariance, the direction a loop is
+written in, PCM's window, consistent groups of false loops, and a false loop that got in and must be taken out.
+"""
+
+import gtsam
+import msgspec
+import numpy as np
+import pytest
+
+from factors.records import FactorKind
+from msn_backend.backend import Backend
+from msn_backend.bench import robust
+from msn_backend.loops import gates
+from msn_backend.loops.closer import LoopLayer, LoopStatus
+from msn_backend.schema import EventKind, RelativeKind
+from tests.conftest import data_file
+from tests.msn_backend.loops.test_closer import LOOP_SIGMA, ODO_SIGMA, Robot, circle, noisy
+
+
+def stream(cfg, gt, loops, seed=0, run_dir=None, close=True, workers=False):
+    """The circle pose by pose (one commit each) with loops {query index: [(match, T_query_match, sigma)]}."""
+    robot = Robot(seed=seed)
+    backend = Backend.create(cfg, run_dir, workers=workers) if run_dir else Backend.create(cfg, None, workers=workers)
+    T = gt[0]
+    backend.submit(robot.keyframe(0, T))
+    backend.commit()
+    for i in range(1, len(gt)):
+        z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
+        T = T.compose(z)
+        backend.submit(robot.keyframe(i, T))
+        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        for j, T_ij, sigma in loops.get(i, []):
+            backend.submit(robot.relative(i, j, T_ij, sigma, RelativeKind.LOOP))
+        backend.commit()
+    if close:
+        backend.close()
+    return backend
+
+
+def status_of(backend):
+    return {(lp.id_from, lp.id_to): lp for lp in backend.loops.loops}
+
+
+def max_gap(a: gtsam.Values, b: gtsam.Values) -> float:
+    return max(np.linalg.norm(a.atPose3(k).translation() - b.atPose3(k).translation()) for k in b.keys())
+
+
+def true_loops(gt, rng, queries, offset):
+    return {i: [(i - offset, noisy(gt[i].between(gt[i - offset]), LOOP_SIGMA, rng), LOOP_SIGMA)] for i in queries}
+
+
+@pytest.fixture
+def gated(cfg):
+    cfg.refinement.min_interval_s = 0.0
+    return cfg
+
+
+def test_every_loop_is_gated_by_default(cfg):
+    assert cfg.loops.trust_frontend_loops is False
+    gt = circle()
+    wrong = gtsam.Pose3(gtsam.Rot3(), np.array([50.0, 0.0, 0.0])).compose(gt[75].between(gt[5]))
+    backend = stream(cfg, gt, {75: [(5, wrong, LOOP_SIGMA)]})
+    (lp,) = backend.loops.loops
+    assert lp.status is LoopStatus.REJECTED
+    assert not [r for r in backend.core.records if r.kind is FactorKind.LOOP]
+
+
+def test_the_gate_uses_the_joint_marginal_of_the_two_poses(gated):
+    """A lap closed by true loops, then a loop 1 m off between two poses the lap's loops tie together: along the
+    odometry alone the 1 m is within their uncertainty (the chain's bound lets it pass), with the loops it is
+    not; and their marginals added as if independent would overstate what is left."""
+    gated.refinement.enabled = False  # the true loops go into the live graph at once (nothing held)
+    gt = circle(n=80)
+    rng = np.random.default_rng(4)
+    loops = true_loops(gt, rng, range(70, 79), offset=70)
+    off = gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0.0, 0.0]))
+    loops[79] = [(9, off.compose(gt[79].between(gt[9])), LOOP_SIGMA)]
+    backend = stream(gated, gt, loops, close=False)
+    backend.commit()  # a loop is decided at the commit after its newer keyframe entered the graph
+    st = status_of(backend)
+    assert all(st[(i, i - 70)].status is LoopStatus.ACCEPTED for i in range(70, 79))
+    lp = st[(79, 9)]
+    assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.MAHALANOBIS, lp.reason
+    threshold = gates.chi2_threshold(gated.loops.mahalanobis_p)
+    assert lp.numbers["chain_d2"] < threshold < lp.numbers["mahalanobis_d2"], lp.numbers
+    ka, kb = backend.keys.pose("r1", 79), backend.keys.pose("r1", 9)
+    T_est = backend.core.pose(ka).between(backend.core.pose(kb))
+    joint = backend.core.joint_marginal_covariance(ka, kb)
+    A = T_est.inverse().AdjointMap()
+    independent = A @ joint[:6, :6] @ A.T + joint[6:, 6:]
+    assert np.trace(independent) > 2 * np.trace(gates.relative_covariance(T_est, joint))
+    backend.close()
+
+
+def test_the_direction_a_loop_is_written_in_changes_no_decision(cfg):
+    """smallGrid3D with 20 false loops, once as the file writes its loops (older -> newer), once reversed."""
+    path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    clean = robust.read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    spoiled = robust.with_edges(clean, clean.edges + robust.spoil(clean, robust.OutlierKind.RANDOM, 20, seed=3))
+    flipped = robust.with_edges(
+        spoiled, [e if robust.is_odometry(e) else robust.reversed_edge(e) for e in spoiled.edges]
+    )
+
+    def decisions(graph):
+        backend = Backend.create(cfg, None, workers=False)
+        for batch in robust.stream(graph):
+            for m in batch:
+                backend.submit(m)
+            backend.commit()
+        backend.close()
+        return {frozenset((lp.id_from, lp.id_to)): lp.status for lp in backend.loops.loops}, backend
+
+    a, backend = decisions(spoiled)
+    b, _ = decisions(flipped)
+    assert len(a) == 173 + 20 and a == b
+    false = {frozenset((e.i, e.j)) for e in spoiled.edges[len(clean.edges) :]}
+    accepted = {k for k, s in a.items() if s is LoopStatus.ACCEPTED}
+    assert not accepted & false
+    assert len(accepted) >= 0.99 * 173  # measured: 172 of the 173 true loops
+
+
+def test_pcm_windows_use_the_newer_end(gated):
+    """Loops written older -> newer, one per keyframe, closing a drift: judged at their older end, they aged out
+    of the window before company came (the bug: refused unless three arrived together)."""
+    gated.loops.mahalanobis = False  # every loop goes to PCM...
+    gated.refinement.enabled = False  # ...and PCM decides alone (nothing is held for a consistency check)
+    gt = circle()
+    rng = np.random.default_rng(5)
+    backend = Backend.create(gated, None, workers=False)
+    robot = Robot(seed=0)
+    T = gt[0]
+    backend.submit(robot.keyframe(0, T))
+    backend.commit()
+    for i in range(1, len(gt)):
+        z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
+        T = T.compose(z)
+        backend.submit(robot.keyframe(i, T))
+        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        if i >= 70:  # from the older keyframe i - 70 to the new one i
+            T_old_new, cov = gates.reversed_measurement(noisy(gt[i].between(gt[i - 70]), LOOP_SIGMA, rng),
+                                                        np.diag(LOOP_SIGMA**2))  # fmt: skip
+            m = robot.relative(i - 70, i, T_old_new, LOOP_SIGMA, RelativeKind.LOOP)
+            backend.submit(msgspec.structs.replace(m, covariance=cov.ravel().tolist()))
+        backend.commit()
+    backend.close()
+    assert [lp.status for lp in backend.loops.loops] == [LoopStatus.ACCEPTED] * 10, [
+        lp.reason for lp in backend.loops.loops
+    ]
+
+
+def false_group(gt, first_a, first_b, size=10, offset=None):
+    """``size`` mutually consistent false loops: stretch b is claimed to lie at ``offset`` from stretch a."""
+    offset = offset or gtsam.Pose3(gtsam.Rot3.Yaw(0.05), np.array([0.2, -0.1, 0.0]))
+    out = {}
+    for k in range(size):
+        a, b = first_a + k, first_b + k
+        # Claim: T_world_b = T_world_a * offset (b is next to a), consistent along both stretches.
+        T_b_claimed = gt[first_a].compose(offset).compose(gt[first_b].between(gt[b]))
+        T_a_b = gt[a].between(T_b_claimed)
+        out.setdefault(b, []).append((a, T_a_b, LOOP_SIGMA))
+    return out
+
+
+def test_a_group_of_ten_consistent_false_loops_is_refused(gated):
+    gt = circle(n=120, radius=30.0)
+    rng = np.random.default_rng(7)
+    loops = true_loops(gt, rng, range(100, 120), offset=100)  # the lap closes on its start
+    for b, items in false_group(gt, first_a=20, first_b=60).items():  # stretch 60-69 claimed next to 20-29
+        loops.setdefault(b, []).extend(items)
+    with_false = stream(gated, gt, loops)
+    without = stream(gated, gt, true_loops(gt, np.random.default_rng(7), range(100, 120), offset=100))
+    st = status_of(with_false)
+    group = [(b, a) for b, items in false_group(gt, 20, 60).items() for a, _, _ in items]
+    assert all(st[p].status is LoopStatus.REJECTED for p in group), [(p, st[p].layer, st[p].reason) for p in group]
+    assert all(st[(i, i - 100)].status is LoopStatus.ACCEPTED for i in range(100, 120))
+    assert max_gap(with_false.core.estimate(), without.core.estimate()) < 1e-3
+
+
+def drifting_lap(cfg, run_dir, look_alike: bool) -> Backend:
+    """A lap whose odometry has a yaw bias (about 3 m of drift), closed by 19 true loops onto its start; with
+    ``look_alike``, pose 100 first claims to be where the drifted map has pose 5 (what the robot believes)."""
+    gt = circle(n=120, radius=30.0)
+    bias = gtsam.Pose3.Expmap(np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.0]))
+    robot = Robot(seed=8)
+    backend = Backend.create(cfg, run_dir, workers=False)
+    T = gt[0]
+    dead_reckoned = [T]
+    backend.submit(robot.keyframe(0, T))
+    backend.commit()
+    rng = np.random.default_rng(8)
+    for i in range(1, len(gt)):
+        z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng).compose(bias)
+        T = T.compose(z)
+        dead_reckoned.append(T)
+        backend.submit(robot.keyframe(i, T))
+        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        if i == 100 and look_alike:
+            backend.submit(robot.relative(100, 5, T.between(dead_reckoned[5]), LOOP_SIGMA, RelativeKind.LOOP))
+        if i > 100:
+            z_loop = noisy(gt[i].between(gt[i - 100]), LOOP_SIGMA, rng)
+            backend.submit(robot.relative(i, i - 100, z_loop, LOOP_SIGMA, RelativeKind.LOOP))
+        backend.commit()
+    return backend
+
+
+def test_a_false_loop_accepted_early_is_retracted_when_the_true_loops_arrive(gated, tmp_path):
+    """A look-alike that agrees with the drifted estimate gets in and locks the drift in: the gate then refuses the
+    true loops of the lap against the bent map. The consistency check takes it out and lets them in, and the
+    journal replays the retraction: the resumed session has the same loops, graph and estimate."""
+    run = tmp_path / "run"
+    backend = drifting_lap(gated, run, look_alike=True)
+    st = status_of(backend)
+    assert st[(100, 5)].status is LoopStatus.ACCEPTED  # it got in...
+    assert sum(st[(i, i - 100)].status is LoopStatus.ACCEPTED for i in range(101, 120)) == 0  # ...and bent the map
+    backend.close()
+    lp = st[(100, 5)]
+    assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.CONSISTENCY and lp.numbers["retractions"] == 1
+    assert any(e.kind is EventKind.LOOP_RETRACTED and e.details["loop_id"] == lp.loop_id for e in backend.events)
+    assert all(st[(i, i - 100)].status is LoopStatus.ACCEPTED for i in range(101, 120))
+    assert backend.summary()["loops_retracted"] == 1
+    clean = drifting_lap(gated, None, look_alike=False)
+    clean.close()
+    assert max_gap(backend.core.estimate(), clean.core.estimate()) < 1e-3  # the map recovered
+
+    resumed = Backend.resume(run, workers=False)
+    try:
+        assert {k: (v.status, v.layer) for k, v in status_of(resumed).items()} == {
+            k: (v.status, v.layer) for k, v in st.items()
+        }
+        rec = lambda b: sorted((r.kind, tuple(r.keys)) for r in b.core.records)  # noqa: E731
+        assert rec(resumed) == rec(backend)
+        assert max_gap(resumed.core.estimate(), backend.core.estimate()) < 1e-6
+    finally:
+        resumed.close()
+
+
+def test_a_loop_the_odometry_strains_to_close_is_kept(gated):
+    """One loop closing a long drift, no other loop near it: a robust solve alone (DCS) prefers ignoring it
+    (CSAIL has such a loop; without it the map is 50 times the optimum's error). The check keeps it."""
+    gt = circle(n=120, radius=30.0)
+    rng = np.random.default_rng(9)
+    z = noisy(gt[119].between(gt[0]), LOOP_SIGMA, rng)
+    backend = stream(gated, gt, {119: [(0, z, LOOP_SIGMA)]})
+    (lp,) = backend.loops.loops
+    assert lp.status is LoopStatus.ACCEPTED, lp.reason
+
+
+def test_the_odometry_chain_bounds_the_relative_covariance(cfg):
+    """The gate's cheap refusal: the chain's prefix sums give the compounded covariance between any two keyframes,
+    which is what the joint marginal of a loop-free chain is and what loops can only shrink."""
+    from msn_backend.loops.closer import LoopCloser, Oriented
+
+    rng = np.random.default_rng(3)
+    closer = LoopCloser(cfg.loops)
+    steps = [gtsam.Pose3.Expmap(rng.normal(0.0, 0.3, 6)) for _ in range(30)]
+    covs = []
+    for i, T in enumerate(steps):
+        L = rng.normal(0.0, 0.02, (6, 6))
+        covs.append(L @ L.T + 1e-4 * np.eye(6))
+        closer.note_odometry("r", i, i + 1, T, covs[-1])
+    for new, old in [(25, 5), (5, 25), (30, 0), (12, 11)]:
+        lo, hi = min(new, old), max(new, old)
+        T, cov = gtsam.Pose3(), np.zeros((6, 6))
+        for k in range(lo, hi):
+            T, cov = gates.compound(T, cov, steps[k], covs[k])
+        expected = gates.inverse_covariance(T, cov) if old < new else cov  # of T_new_old
+        o = Oriented("r", new, new, "r", old, old, gtsam.Pose3(), np.eye(6))
+        np.testing.assert_allclose(closer._chain_covariance(o), expected, rtol=1e-9, atol=1e-12)
+    assert closer._chain_covariance(Oriented("r", 5, 5, "q", 2, 2, gtsam.Pose3(), np.eye(6))) is None
