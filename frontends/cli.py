@@ -72,7 +72,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from frontends.sim import SimConfig, Simulator, read_trajectory
 
     try:
-        config = SimConfig(seed=args.seed, outliers=args.outliers, keyframe_distance_m=args.keyframe_distance)
+        config = SimConfig(
+            seed=args.seed,
+            outliers=args.outliers,
+            keyframe_distance_m=args.keyframe_distance,
+            lookalike_distance_m=tuple(args.lookalike_m),
+            swap_loops=args.swap_loops,
+        )
         sim = Simulator(read_trajectory(args.path, args.format), config)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -94,8 +100,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     if args.outliers > 0:
         print(
-            "note: the false loops arrive as verified RelativePose loops; a backend with the default config trusts "
-            "those (robust kernel only). Serve with --config configs/loops.yaml to send them through every layer.",
+            "note: the random false loops arrive as verified RelativePose loops; the backend gates them like any "
+            "other loop unless it serves with configs/trust-frontend-loops.yaml.",
             file=sys.stderr,
         )
     sent = _streamed(
@@ -295,6 +301,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--source", help="front-end id (default sim-<robot>)")
     s.add_argument("--rate", type=float, default=0.0, help="keyframes per second (default: as fast as acked)")
     s.add_argument("--keyframe-distance", type=float, default=2.0, help="metres travelled per keyframe (default 2)")
+    s.add_argument(
+        "--lookalike-m", type=float, nargs=2, default=[10.0, 50.0], metavar=("MIN", "MAX"),
+        help="a look-alike copies a place this far from its own (default: 10 50)",
+    )  # fmt: skip
+    s.add_argument("--swap-loops", action="store_true", help="write random false loops from older to newer")
     s.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
     s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
     s.set_defaults(func=cmd_sim)

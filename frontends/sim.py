@@ -157,6 +157,15 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(c, -1.0, 1.0))
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of a 4x4 pose in GTSAM's tangent order [rot, trans]."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = A[3:, 3:] = R
+    A[3:, :3] = _skew(t[None])[0] @ R
+    return A
+
+
 def poses_from_matrices(T: np.ndarray) -> list[Pose]:
     """(N, 4, 4) -> wire poses with one canonical quaternion sign (equal poses encode equally)."""
     q = quaternions_xyzw(T[:, :3, :3])
@@ -247,6 +256,8 @@ class SimConfig:
     """A look-alike copies a place this far (ground truth) from its own."""
     lookalike_min_cosine: float = 0.8
     """Global-descriptor cosine a look-alike has with the place it copies."""
+    swap_loops: bool = False
+    """Write the random false pairs from the older keyframe to the newer one (as pose-graph files write loops)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.outliers <= 0.9:
@@ -677,16 +688,21 @@ class Simulator:
                     )
                 )
             for c in loops.get(k, []):
+                T, a, b, cov = c.T_query_match, k, c.match_id, loop_cov
+                if cfg.swap_loops:  # the same measurement written the other way: T^-1, Ad(T) C Ad(T)^T
+                    A = adjoint(T)
+                    T, a, b = inv_se3(T), c.match_id, k
+                    cov = _flat_covariance(A @ np.asarray(loop_cov).reshape(6, 6) @ A.T)
                 batch.append(
                     RelativePose(
                         **header,
                         seq=next(seq),
                         stamp_ns=stamp,
                         kind=RelativeKind.LOOP,
-                        from_id=k,
-                        to_id=c.match_id,
-                        T_from_to=poses_from_matrices(c.T_query_match[None])[0],
-                        covariance=loop_cov,
+                        from_id=a,
+                        to_id=b,
+                        T_from_to=poses_from_matrices(T[None])[0],
+                        covariance=cov,
                     )
                 )
             out.append(batch)

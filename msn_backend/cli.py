@@ -61,7 +61,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
-            result = pgo.run(args.path, cfg, run_dir=args.run_dir, progress=update, repeat=args.repeat)
+            result = pgo.run(
+                args.path, cfg, run_dir=args.run_dir, progress=update, repeat=args.repeat, clean=args.clean
+            )
     elif args.what == "mapping":
         from msn_backend.bench import mapping
 
@@ -69,13 +71,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
         with bar:
             result = mapping.run(args.path, budget_s=args.budget_s, cfg=cfg.submaps, progress=update)
     elif args.what == "loops":
-        from frontends.sim import TrajectoryFormat
+        from frontends.sim import SimConfig, TrajectoryFormat
         from msn_backend.bench import loops
 
+        sim = SimConfig(lookalike_distance_m=tuple(args.lookalike_m), swap_loops=args.swap_loops)
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = loops.run(
-                args.path, TrajectoryFormat(args.format), cfg, outliers=args.outliers, seed=args.seed, progress=update
+                args.path, TrajectoryFormat(args.format), cfg, args.outliers, args.seed, sim, progress=update
+            )
+    elif args.what == "robust":
+        from msn_backend.bench import robust
+
+        update, bar = progress_bar(Path(args.path).name)
+        with bar:
+            result = robust.run(
+                args.path,
+                cfg,
+                robust.OutlierKind(args.kind),
+                count=args.count,
+                seed=args.seed,
+                reverse=args.reverse,
+                progress=update,
+                write=args.write,
             )
     elif args.what == "tracking":
         from msn_backend.bench import tracking
@@ -334,16 +352,27 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
     b.add_argument(
         "what",
-        choices=["pgo", "transport", "loops", "mapping", "tracking"],
+        choices=["pgo", "transport", "loops", "robust", "mapping", "tracking"],
         help="pgo: in-process vs bare iSAM2 and batch LM; transport: the same over Zenoh; "
         "loops: the simulator's robot with false loop candidates, against accept-all, GNC and an oracle; "
+        "robust: false loops added to a pose graph the Vertigo way, streamed, against batch LM/Huber/DCS/GNC; "
         "mapping: neural submaps on an RGB-D folder, held-out view synthesis; "
         "tracking: the optical-flow tracker on an RGB-D folder, local window vs frame-to-keyframe",
     )
     b.add_argument("path", help="pose-graph file (g2o or TORO), or a trajectory for loops")
     b.add_argument("--format", choices=["kitti", "tum"], default="kitti", help="loops: trajectory format")
     b.add_argument("--outliers", type=float, default=0.5, help="loops: share of false loop candidates")
-    b.add_argument("--seed", type=int, default=0, help="loops: simulator seed")
+    b.add_argument(
+        "--lookalike-m", type=float, nargs=2, default=[10.0, 50.0], metavar=("MIN", "MAX"),
+        help="loops: a look-alike copies a place this far from its own",
+    )  # fmt: skip
+    b.add_argument("--swap-loops", action="store_true", help="loops: random false loops written older -> newer")
+    b.add_argument("--seed", type=int, default=0, help="loops, robust: random seed")
+    b.add_argument("--kind", choices=["random", "local", "group"], default="random", help="robust: false loops")
+    b.add_argument("--count", type=int, default=100, help="robust: how many false loops")
+    b.add_argument("--reverse", action="store_true", help="robust: write every loop newer -> older")
+    b.add_argument("--write", help="robust: also save the spoiled graph to this g2o file")
+    b.add_argument("--clean", help="pgo: the outlier-free original of a spoiled file, to score the estimate on")
     b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
     b.add_argument("--stride", type=int, default=1, help="tracking: use every N-th frame")
     b.add_argument(

@@ -85,7 +85,6 @@ def run(
 ) -> dict:
     path = Path(path)
     cfg = copy.deepcopy(cfg)
-    cfg.loops.trust_frontend_loops = False  # the simulator's random pairs arrive as front-end loops
     sc = copy.deepcopy(sim_cfg) if sim_cfg is not None else SimConfig()
     sc = dataclasses.replace(sc, outliers=outliers, seed=seed)
     t0 = time.perf_counter()
@@ -140,26 +139,38 @@ def run(
         if t
     ]
 
+    # Every baseline may meet an ill-conditioned graph (an unseen trajectory, many outliers): it is reported as
+    # failed, and the rest of the benchmark goes on.
+    failures: dict[str, str] = {}
+
+    def attempt(name: str, solve: Callable[[], gtsam.Values]) -> gtsam.Values | None:
+        try:
+            return solve()
+        except RuntimeError as exc:
+            failures[f"{name}_error"] = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            return None
+
+    def ate_of(values: gtsam.Values | None) -> float:
+        return ate_m(gt, _matrices(values, keys)) if values is not None else float("nan")
+
     t0 = time.perf_counter()
-    oracle = batch_solve(base + true_records, odo_values)
-    oracle_gaussian = batch_solve(base + true_gaussian, odo_values)
-    accept_all = batch_solve(base + cand_records, odo_values)
+    oracle = attempt("oracle", lambda: batch_solve(base + true_records, odo_values))
+    oracle_gaussian = attempt("oracle_gaussian", lambda: batch_solve(base + true_gaussian, odo_values))
+    accept_all = attempt("accept_all", lambda: batch_solve(base + cand_records, odo_values))
     baselines_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    try:
-        gnc = _gnc(base + cand_records, odo_values)
-        gnc_error = ""
-    except RuntimeError as exc:
-        gnc, gnc_error = None, str(exc).strip().splitlines()[0]
+    gnc = attempt("gnc", lambda: _gnc(base + cand_records, odo_values))
     gnc_s = time.perf_counter() - t0
 
-    ate_oracle = ate_m(gt, _matrices(oracle, keys))
+    ate_oracle = ate_of(oracle)
     ate_ours = ate_m(gt, _matrices(backend.core.estimate(), keys))
     out = {
         "benchmark": "loops",
         "dataset": path.name,
         "outliers": outliers,
         "seed": seed,
+        "lookalike_distance_m": list(sc.lookalike_distance_m),
+        "swap_loops": sc.swap_loops,
         "keyframes": len(batches),
         "candidates": len(loops),
         "candidates_true": n_true,
@@ -176,9 +187,9 @@ def run(
         "ate_ours_m": ate_ours,
         "ate_oracle_m": ate_oracle,
         "ate_ratio": ate_ours / ate_oracle if ate_oracle > 0 else float("nan"),
-        "ate_oracle_gaussian_m": ate_m(gt, _matrices(oracle_gaussian, keys)),
-        "ate_accept_all_m": ate_m(gt, _matrices(accept_all, keys)),
-        "ate_gnc_m": ate_m(gt, _matrices(gnc, keys)) if gnc is not None else float("nan"),
+        "ate_oracle_gaussian_m": ate_of(oracle_gaussian),
+        "ate_accept_all_m": ate_of(accept_all),
+        "ate_gnc_m": ate_of(gnc),
         "loop_nees_per_dof": float(np.mean(true_d2)) / 6 if true_d2 else float("nan"),
         "true_loops_beyond_kernel": _beyond_kernel(true_d2, cfg),
         "p50_update_ms": float(np.percentile(backend.update_latencies_s, 50) * 1e3),
@@ -189,8 +200,7 @@ def run(
         "batch_baselines_s": baselines_s,
         "gnc_s": gnc_s,
     }
-    if gnc_error:
-        out["gnc_error"] = gnc_error
+    out.update(failures)
     return out
 
 

@@ -180,8 +180,14 @@ def run(
     progress: Progress | None = None,
     baseline: bool = True,
     repeat: int = 1,
+    clean: str | Path | None = None,
 ) -> dict:
-    """``repeat`` > 1 runs that many lockstep passes and reports the one with the median overhead ratio."""
+    """``repeat`` > 1 runs that many lockstep passes and reports the one with the median overhead ratio.
+
+    ``clean``: the outlier-free original of a spoiled file (``bench robust --write``). The estimate is then also
+    scored on it: its error there over its own batch optimum, and the position RMSE against that optimum. Without
+    it, ``error_ratio`` divides by the optimum of the spoiled graph itself, which a bent map can beat.
+    """
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
@@ -243,6 +249,17 @@ def run(
         if repeat > 1:
             out["raw_isam2_runs_s"] = [p.raw_s for p in passes]
             out["overhead_ratio_runs"] = [p.ratio for p in passes]
+    if clean is not None:
+        from msn_backend.bench.robust import Scorer
+
+        scorer = Scorer(read_pose_graph(clean, cfg.graph.planar_lift_sigma), lambda i: backend.keys.pose(robot, i))
+        s = scorer(backend.core.estimate())
+        out.update(
+            clean_dataset=Path(clean).name,
+            clean_error_ratio=s.error_ratio,
+            clean_ate_rmse_m=s.ate_rmse_m,
+            clean_optimum_error=scorer.optimum_error,
+        )
     if run_dir is not None:
         out["run_dir"] = str(run_dir)
     return out

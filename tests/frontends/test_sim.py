@@ -233,6 +233,32 @@ def test_random_pairs_are_far_and_wrong(sim05):
         assert not sim05.is_true_loop(c.query_id, c.match_id, c.T_query_match)
 
 
+def test_swapped_loops_are_the_same_measurements_written_older_to_newer():
+    from msn_backend.loops import gates
+
+    T = kitti("05")[:1600]
+    straight, swapped = (Simulator(T, SimConfig(outliers=0.3, swap_loops=s)) for s in (False, True))
+
+    def loops(sim):
+        return [m for b in sim.batches() for m in b if isinstance(m, RelativePose) and m.kind is RelativeKind.LOOP]
+
+    a, b = loops(straight), loops(swapped)
+    assert a and len(a) == len(b)
+    for la, lb in zip(a, b, strict=True):
+        assert (lb.from_id, lb.to_id) == (la.to_id, la.from_id) and lb.from_id < lb.to_id
+        Ta = gtsam.Pose3(gtsam.Rot3.Quaternion(la.T_from_to.q[3], *la.T_from_to.q[:3]), np.array(la.T_from_to.t))
+        T_rev, cov_rev = gates.reversed_measurement(Ta, np.reshape(la.covariance, (6, 6)))
+        Tb = gtsam.Pose3(gtsam.Rot3.Quaternion(lb.T_from_to.q[3], *lb.T_from_to.q[:3]), np.array(lb.T_from_to.t))
+        assert Tb.equals(T_rev, 1e-9)
+        np.testing.assert_allclose(np.reshape(lb.covariance, (6, 6)), cov_rev, atol=1e-12)
+
+
+def test_lookalike_distance_is_configurable():
+    sim = Simulator(kitti("05")[:1600], SimConfig(outliers=0.3, lookalike_distance_m=(2.0, 8.0)))
+    near = [c for c in sim.false_candidates if c.kind is FalseKind.LOOKALIKE]
+    assert near and all(2.0 <= c.gt_distance_m <= 8.0 + 1e-9 for c in near)
+
+
 def test_lookalike_registers_to_a_wrong_pose_and_a_revisit_to_the_right_one(sim05):
     D = np.stack([o.descriptor for o in sim05.observations])
     looks = [c for c in sim05.false_candidates if c.kind is FalseKind.LOOKALIKE]

@@ -1,0 +1,54 @@
+"""``bench robust``: the Vertigo protocol on a real pose graph, in a short form (smallGrid3D, 30 false loops)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from frontends.posegraph import read_pose_graph
+from msn_backend.bench import pgo, robust
+from msn_backend.cli import main
+from tests.conftest import data_file
+
+SMALL_GRID = "posegraphs/smallGrid3D/smallGrid3D.g2o"
+
+
+@pytest.mark.parametrize("kind", list(robust.OutlierKind))
+def test_spoil_makes_vertigo_false_loops(kind):
+    graph = read_pose_graph(data_file(SMALL_GRID))
+    false = robust.spoil(graph, kind, 30, seed=1)
+    again = robust.spoil(graph, kind, 30, seed=1)
+    assert len(false) == 30 and [(e.i, e.j, e.T_i_j) for e in false] == [(e.i, e.j, e.T_i_j) for e in again]
+    assert all(abs(e.j - e.i) >= 2 for e in false)
+    if kind is robust.OutlierKind.LOCAL:
+        assert all(abs(e.j - e.i) <= robust.LOCAL_SPAN + 1 for e in false)
+    if kind is robust.OutlierKind.GROUP:  # runs of 10 along both stretches, each claiming the same placement
+        for g in range(3):
+            run = false[10 * g : 10 * g + 10]
+            assert [e.i - run[0].i for e in run] == list(range(10)) == [e.j - run[0].j for e in run]
+
+
+def test_bench_robust_reports_ours_and_every_baseline(cfg, tmp_path):
+    spoiled = tmp_path / "spoiled.g2o"
+    r = robust.run(data_file(SMALL_GRID), cfg, robust.OutlierKind.RANDOM, 30, seed=2, write=spoiled)
+    assert (r["true_loops"], r["false_loops"]) == (173, 30)
+    # The goals of the robust-SLAM issue, met on this graph.
+    assert r["error_ratio"] <= 1.01 and r["loop_precision"] >= 0.99 and r["loop_recall"] >= 0.95, r
+    assert r["clean_run_error_ratio"] <= 1.001
+    for name in ("lm", "huber_lm", "dcs_lm", "gnc_tls"):
+        assert math.isfinite(r[f"{name}_error_ratio"]) or f"{name}_error" in r
+    assert r["lm_error_ratio"] > 1.5  # the false loops bend a plain solve: the benchmark is not trivial
+    # The spoiled file reads back as the same graph, and bench pgo scores it on the clean original.
+    back, original = read_pose_graph(spoiled), read_pose_graph(data_file(SMALL_GRID))
+    assert len(back.edges) == len(original.edges) + 30 and back.vertices.keys() == original.vertices.keys()
+    p = pgo.run(spoiled, cfg, baseline=False, clean=data_file(SMALL_GRID))
+    assert p["clean_error_ratio"] == pytest.approx(r["error_ratio"], rel=1e-3)
+    assert p["error_ratio"] < p["clean_error_ratio"] * 10  # both finite; the spoiled optimum is not the reference
+
+
+def test_bench_robust_cli_prints_one_json_object_last(capsys):
+    assert main(["bench", "robust", str(data_file(SMALL_GRID)), "--kind", "group", "--count", "20", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["benchmark"] == "robust" and report["kind"] == "group" and report["count"] == 20
+    assert np.isfinite(report["p99_update_ms"]) and report["p99_ratio"] > 0
