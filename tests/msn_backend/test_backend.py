@@ -77,6 +77,8 @@ def test_out_of_order_odometry_resolves(cfg):
 
 def test_two_robots_joined_by_an_inter_robot_loop(cfg):
     cfg.graph.loop_kernel = cfg.graph.loop_kernel.NONE
+    # The joining itself, with one loop: gated, a lone loop between two robots would wait for PCM's company.
+    cfg.loops.trust_frontend_loops = True
     b = Backend.create(cfg, None, workers=False)
     msgs = [
         kf(0, 0, "a"),
@@ -214,6 +216,7 @@ def test_refinement_backs_off_while_it_finds_nothing(cfg):
 def test_final_refinement_is_applied_whenever_it_is_better(cfg):
     """``min_improvement`` keeps the live graph from rebuilding for crumbs; the session still ends at the best."""
     cfg.refinement.min_improvement = 0.5  # no background refinement could pass this
+    cfg.loops.trust_frontend_loops = True  # the refinement alone: no loop waits for a consistency check
     backend = Backend.create(cfg, None, workers=False)
     feed(backend, encoded_stream(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"), cfg))
     before = backend.core.error()

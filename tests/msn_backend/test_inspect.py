@@ -41,7 +41,7 @@ def test_the_audit_lists_the_planted_false_loop_as_rejected(session):
     q, m = FALSE_LOOP
     (false,) = [lp for lp in rep.loops if (lp["id_from"], lp["id_to"]) == (q, m)]
     assert false["status"] == "rejected" and false["layer"] == "mahalanobis"
-    assert false["numbers"]["mahalanobis_d2"] > 1000  # 50 m off: far beyond any chi2 gate
+    assert false["numbers"]["chain_d2"] > 1000  # 50 m off: beyond any chi2 gate even with the chain's uncertainty
     true = [lp for lp in rep.loops if lp["id_from"] in TRUE_LOOPS]
     assert len(true) == len(TRUE_LOOPS) and all(lp["status"] == "accepted" for lp in true)
     assert rep.loop_counts() == {"rejected_mahalanobis": 1, "accepted": len(TRUE_LOOPS)}

@@ -25,6 +25,9 @@ from tests.conftest import DATA
 pytestmark = pytest.mark.timeout(300)
 LIVING_ROOM = DATA / "rgbd" / "open3d_livingroom1_clean_micro"
 COV = np.diag([1e-4] * 3 + [1e-4] * 3).ravel().tolist()
+# The drifting tracker's own account of its steps: 0.02 rad of yaw drift per step is within its 0.03 rad sigma, so
+# the gates see a loop that closes the drift as plausible (with COV it would be refused, rightly).
+ODOMETRY_COV = np.diag([9e-4] * 3 + [1e-4] * 3).ravel().tolist()
 SMALL_MAPS = {
     "submaps": {
         "field": {"resolution": 32, "channels": 8, "frequencies": 2},
@@ -33,7 +36,6 @@ SMALL_MAPS = {
         "render_samples": 16,
         "delta_dist": 0.5,
     },
-    "refinement": {"enabled": False},
 }
 
 
@@ -56,7 +58,7 @@ def yaw(T: np.ndarray, angle: float) -> np.ndarray:
     return out
 
 
-def relative(kind, seq, a, b, T_a_b) -> RelativePose:
+def relative(kind, seq, a, b, T_a_b, cov=COV) -> RelativePose:
     return RelativePose(
         source="replay",
         seq=seq,
@@ -66,7 +68,7 @@ def relative(kind, seq, a, b, T_a_b) -> RelativePose:
         from_id=a,
         to_id=b,
         T_from_to=pose_from_matrix(T_a_b),
-        covariance=COV,
+        covariance=cov,
     )
 
 
@@ -92,7 +94,11 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
             c.send(keyframe_from_frame(dataclasses.replace(f, T_world_cam=T_drift[i]), "robot", "replay", seq, i))
             seq += 1
             if i:
-                c.send(relative(RelativeKind.ODOMETRY, seq, i - 1, i, np.linalg.inv(T_drift[i - 1]) @ T_drift[i]))
+                c.send(
+                    relative(
+                        RelativeKind.ODOMETRY, seq, i - 1, i, np.linalg.inv(T_drift[i - 1]) @ T_drift[i], ODOMETRY_COV
+                    )
+                )
                 seq += 1
         assert c.wait_acked(timeout=60)
         before = wait_for_map(backend.endpoint, len(frames))
@@ -105,6 +111,10 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
         c.send(relative(RelativeKind.LOOP, seq, last, 0, np.linalg.inv(T_ref[last]) @ T_ref[0]))
         assert c.wait_acked(timeout=60)
         deadline = time.monotonic() + 60
+        # A lone loop the map disagrees with waits for the consistency check, which runs in the background.
+        while not any(e.kind is EventKind.LOOP_ACCEPTED for e in events) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert any(e.kind is EventKind.LOOP_ACCEPTED for e in events), [e for e in events if "loop" in e.kind]
         while True:
             snap = msgspec.msgpack.decode(query(backend.endpoint, "msn/backend/graph"), type=Snapshot)
             after = get_json(backend.endpoint, "msn/backend/map")

@@ -117,18 +117,22 @@ def test_stream_end_to_end(backend_process, tmp_path):
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not any(124 in u.ids for u in updates):
             time.sleep(0.05)
-    assert any(124 in u.ids for u in updates)
-    state = query_json(backend.endpoint)
-    assert state["poses"] == 125 and state["factors"] == 298 and state["messages"] == 422
-    s = zenoh.open(client_config([backend.endpoint]))
-    deadline = time.monotonic() + 30
-    while True:  # what moved is published once the input pauses; a refinement may move things once more
-        graph = [r for r in s.get("msn/backend/graph", timeout=10.0)]
-        snap = msgspec.msgpack.decode(graph[0].ok.payload.to_bytes())
-        if max(u.graph_version for u in updates) >= snap["graph_version"] or time.monotonic() > deadline:
-            break
-        time.sleep(0.1)
-    s.close()
+        assert any(124 in u.ids for u in updates)
+        # Loops the estimate did not agree with yet wait for a consistency check, which runs in the background;
+        # the client stays subscribed to see the poses they move.
+        deadline = time.monotonic() + 60
+        while (state := query_json(backend.endpoint))["factors"] < 298 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert state["poses"] == 125 and state["factors"] == 298 and state["messages"] == 422
+        s = zenoh.open(client_config([backend.endpoint]))
+        deadline = time.monotonic() + 30
+        while True:  # what moved is published once the input pauses; a refinement may move things once more
+            graph = [r for r in s.get("msn/backend/graph", timeout=10.0)]
+            snap = msgspec.msgpack.decode(graph[0].ok.payload.to_bytes())
+            if max(u.graph_version for u in updates) >= snap["graph_version"] or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        s.close()
     assert len(snap["records"]) == 298
     # A subscriber that keeps the latest pose of each id holds the backend's estimate (to change_tolerance).
     latest: dict[int, np.ndarray] = {}
@@ -237,6 +241,7 @@ def uninterrupted_records(batches, cfg):
         for m in batch:
             b.submit(m)
         b.commit()
+    b.close()  # held loops are decided at the end (serve's are by then too)
     return b.core.records
 
 
