@@ -32,7 +32,7 @@ from factors.builders import (
     record_from_relative,
 )
 from factors.covariance import isotropic
-from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme
+from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme, KeySchemeError
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
@@ -355,7 +355,10 @@ class Backend:
             self.stats.duplicates += 1
             return SubmitStatus.DUPLICATE
         try:
-            records, keyframe = self._records_for(msg)
+            try:
+                records, keyframe = self._records_for(msg)
+            except KeySchemeError as exc:  # an id or a robot the key scheme cannot hold (e.g. nanosecond ids)
+                raise InputRejected(msg, "id", str(exc)) from exc
         except (InputRejected, SchemaError) as exc:
             self.stats.rejected += 1
             self.emit(

@@ -272,7 +272,14 @@ def decode(data: bytes, msg_type: type[msgspec.Struct] | str, *, max_bytes: int 
         raise SchemaError(path or "payload", m.group("reason") if m else str(exc), name) from exc
     except msgspec.DecodeError as exc:
         raise SchemaError("payload", f"not valid MessagePack: {exc}", name) from exc
-    validate(msg)
+    except UnicodeDecodeError as exc:  # msgspec lets it through: a string field that is not UTF-8
+        raise SchemaError("payload", f"a string field is not valid UTF-8: {exc}", name) from exc
+    try:
+        validate(msg)
+    except SchemaError:
+        raise
+    except (ValueError, TypeError, IndexError, OverflowError) as exc:  # a check tripped on its own input
+        raise SchemaError("payload", f"invalid {name}: {type(exc).__name__}: {exc}", name) from exc
     return msg
 
 
@@ -347,14 +354,14 @@ def validate_array(a: Array, field: str, name: str = "", ndim: int | None = None
         raise SchemaError(f"{field}.dtype", f"dtype {a.dtype!r} not in {ALLOWED_DTYPES}", name)
     if any(s < 0 for s in a.shape):
         raise SchemaError(f"{field}.shape", f"negative dimension in {a.shape}", name)
-    expected = int(np.prod(a.shape, dtype=np.int64)) * np.dtype(a.dtype).itemsize
+    expected = math.prod(a.shape) * np.dtype(a.dtype).itemsize  # exact: an int64 product can wrap around
     if expected != len(a.data):
         raise SchemaError(
             f"{field}.data", f"shape {a.shape} of {a.dtype} needs {expected} bytes, got {len(a.data)}", name
         )
     if ndim is not None and len(a.shape) != ndim:
         raise SchemaError(f"{field}.shape", f"expected {ndim} dimensions, got shape {a.shape}", name)
-    if cols is not None and a.shape[-1] != cols:
+    if cols is not None and (not a.shape or a.shape[-1] != cols):
         raise SchemaError(f"{field}.shape", f"expected {cols} columns, got shape {a.shape}", name)
     if a.dtype.startswith("float") and not np.isfinite(a.to_numpy()).all():
         raise SchemaError(field, "array holds NaN or Inf", name)

@@ -63,6 +63,26 @@ def test_duplicates_and_rejections_lose_nothing(cfg):
     b.close()
 
 
+def test_ids_and_robots_the_key_scheme_cannot_hold_are_refused_and_the_rest_is_kept(cfg):
+    """A front-end using nanosecond stamps as ids, or a 63rd robot: refused with a reason, nothing else lost."""
+    from factors.keys import ROBOT_LABELS
+
+    b = Backend.create(cfg, None, workers=False)
+    assert b.submit(kf(0, 0)) is SubmitStatus.ACCEPTED
+    with pytest.raises(InputRejected, match=r"id: index \d+ outside"):
+        b.submit(msgspec.structs.replace(kf(1, 1), id=1_700_000_000_000_000_000))
+    for i in range(1, len(ROBOT_LABELS)):
+        assert b.submit(kf(0, 0, robot=f"r{i + 1}")) is SubmitStatus.ACCEPTED
+    with pytest.raises(InputRejected, match="more than"):
+        b.submit(kf(0, 0, robot="one-too-many"))
+    assert b.submit(kf(2, 1, x=1.0)) is SubmitStatus.ACCEPTED
+    assert b.submit(odo(3, 0, 1)) is SubmitStatus.ACCEPTED
+    b.commit()
+    assert len(b.core.keys()) == len(ROBOT_LABELS) + 1
+    assert [e.details["field"] for e in b.events if e.kind is EventKind.INPUT_REJECTED] == ["id", "id"]
+    b.close()
+
+
 def test_out_of_order_odometry_resolves(cfg):
     b = Backend.create(cfg, None, workers=False)
     for seq, m in enumerate([kf(0, 0), kf(1, 1), kf(2, 2), odo(3, 1, 2), odo(4, 0, 1)]):

@@ -112,6 +112,21 @@ def test_wrong_array_byte_count():
     reject(kf(descriptor=bad), "descriptor.data", "needs 16 bytes")
 
 
+def test_an_array_whose_shape_product_overflows_is_refused():
+    """2^32 x 2^32 wraps around in int64 arithmetic (to 0 bytes); the check must see the true size."""
+    reject(kf(descriptor=Array(dtype="float32", shape=[2**32, 2**32], data=b"")), "descriptor.data", "needs")
+    reject(kf(descriptor=Array(dtype="uint8", shape=[2**63 + 1], data=b"")), "descriptor.data", "needs")
+
+
+def test_invalid_utf8_in_a_string_field_is_refused():
+    raw = schema.encode(kf(source="fe\u00e9"))
+    bad = raw.replace("fe\u00e9".encode(), b"fe\xff\xfe", 1)
+    assert bad != raw
+    with pytest.raises(SchemaError) as exc:
+        schema.decode(bad, Keyframe)
+    assert "UTF-8" in exc.value.reason
+
+
 def test_feature_rows_mismatch():
     feats = LocalFeatures(
         keypoints=Array.from_numpy(np.zeros((4, 2), np.float32)),

@@ -23,7 +23,7 @@ from msn_backend import schema
 from msn_backend.config import Initialization, ZenohConfig, config_from_dict
 from msn_backend.graph.refine import arrays_to_values, refine
 from msn_backend.inspect import load_session_graph, summarize
-from msn_backend.schema import Event, EventKind, Keyframe, Pose, PoseUpdate, RelativeKind, RelativePose
+from msn_backend.schema import Array, Event, EventKind, Keyframe, Pose, PoseUpdate, RelativeKind, RelativePose
 from msn_backend.wire import client_config, query, zenoh_config
 from tests.conftest import REPO, data_file
 
@@ -205,6 +205,15 @@ def test_bad_input_over_the_wire(backend_process):
         put("msn/r1/in/odometry", schema.encode(nan), encoding=enc)  # invalid value
         unknown = msgspec.structs.replace(odo, seq=2, to_id=99)
         put("msn/r1/in/odometry", schema.encode(unknown), encoding=enc)  # unknown keyframe id
+        # Each of these used to stop serve: an id beyond the key scheme (nanosecond stamps as ids), a string that
+        # is not UTF-8, an array whose shape product wraps around in int64.
+        kf_enc = zenoh.Encoding(schema.encoding_of("Keyframe"))
+        raw_kf = Keyframe(source="raw", seq=3, stamp_ns=1, robot="r1", id=1_700_000_000_000_000_000, T_world_cam=ident)
+        put("msn/r1/in/keyframe", schema.encode(raw_kf), encoding=kf_enc)
+        latin = schema.encode(msgspec.structs.replace(raw_kf, seq=4, id=3, source="raw\u00e9"))
+        put("msn/r1/in/keyframe", latin.replace("raw\u00e9".encode(), b"raw\xff\xfe", 1), encoding=kf_enc)
+        wrap = Array(dtype="float32", shape=[2**32, 2**32], data=b"")
+        put("msn/r1/in/keyframe", schema.encode(msgspec.structs.replace(raw_kf, seq=5, id=4, descriptor=wrap)), kf_enc)
         good1 = c.stamp(Keyframe, id=1, T_world_cam=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0, 0, 1.0]))
         c.send(good1)
         c.send(
@@ -221,16 +230,17 @@ def test_bad_input_over_the_wire(backend_process):
         reuse = msgspec.structs.replace(good1, id=5)  # same (source, seq) as good1, different content
         put("msn/r1/in/keyframe", schema.encode(reuse), encoding=zenoh.Encoding(schema.encoding_of("Keyframe")))
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and sum(e.kind is EventKind.INPUT_REJECTED for e in events) < 6:
+        while time.monotonic() < deadline and sum(e.kind is EventKind.INPUT_REJECTED for e in events) < 9:
             time.sleep(0.05)
         session.close()
     reasons = [e.message for e in events if e.kind is EventKind.INPUT_REJECTED]
-    assert len(reasons) == 6, reasons
-    for needle in ["MessagePack", "major version 7", "finite", "unknown keyframe r1/99", "different message"]:
+    assert len(reasons) == 9, reasons
+    needles = ["MessagePack", "major version 7", "finite", "unknown keyframe r1/99", "different message"]
+    for needle in needles + ["2^48", "UTF-8", "bytes, got 0"]:
         assert any(needle in r for r in reasons), (needle, reasons)
     state = query_json(backend.endpoint)
     assert state["poses"] == 2 and state["factors_by_kind"] == {"prior": 1, "odometry": 1}
-    assert state["rejected"] == 6
+    assert state["rejected"] == 9
 
 
 def uninterrupted_records(batches, cfg):
