@@ -19,7 +19,7 @@ import msgspec
 import numpy as np
 
 from factors.builders import graph_from_records, pose3_from_array, pose_rows
-from factors.records import FactorKind, FactorRecord
+from factors.records import FactorRecord
 from msn_backend.config import Initialization, RefinementConfig
 from msn_backend.loops import consistency
 
@@ -173,25 +173,19 @@ def refine_checked(
 ) -> RefineOutcome:
     """The consistency check over ``candidates`` (see :mod:`msn_backend.loops.consistency`) as a refinement.
 
-    The check weighs the measured factors only: damping priors (the graph core's own, from recoveries) would bias
-    every proposal towards where the estimate was when a system was indeterminant. Where the graph is not
-    determined without them, the check runs with them.
+    ``base`` keeps the graph core's damping priors (from recoveries): the check without them was tried, and on
+    CSAIL its solution ended further from the optimum of the file's own graph (error ratio 1.017 against 1.006).
     """
     t0 = time.perf_counter()
     current = graph_from_records(base + [r for r, a in zip(candidates, accepted, strict=True) if a])
     initial_error = current.error(initial)
-    measured = [r for r in base if r.kind is not FactorKind.DAMPING]
-    for records in [measured, base] if len(measured) < len(base) else [base]:
-        try:
-            v = consistency.check(
-                records, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations,
-                relative_error_tol, budget_s,
-            )  # fmt: skip
-            break
-        except consistency.ConsistencyError as exc:
-            error = str(exc)
-    else:
-        return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, error)
+    try:
+        v = consistency.check(
+            base, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations, relative_error_tol,
+            budget_s,
+        )  # fmt: skip
+    except consistency.ConsistencyError as exc:
+        return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, str(exc))
     final_error = graph_from_records(base + [candidates[i] for i in v.inliers]).error(v.values)
     attempts = {f"check_{k}": a for k, a in v.attempts.items()}
     return RefineOutcome(
