@@ -123,6 +123,8 @@ class Pass:
     close_s: float
     raw_s: float = 0.0
     raw_error: float = float("nan")
+    raw_failed: str = ""
+    """Why the bare loop stopped (plain iSAM2 has no recovery: CSAIL's lifted planar graph is indeterminate)."""
 
     @property
     def total_s(self) -> float:
@@ -146,25 +148,33 @@ def _pass(batches, decoded, cfg: Config, run_dir: Path | None, progress: Progres
         backend.wait_ready()  # the bare loop's clock starts after its imports too
         bare = BareISAM2(cfg) if decoded is not None else None
         ours = raw = 0.0
+        failed = ""
         clock = time.perf_counter
+
+        def bare_step(n: int) -> float:
+            nonlocal bare, failed
+            t = clock()
+            try:
+                bare.step(decoded[n])
+            except RuntimeError as exc:
+                failed = f"update {n}: {str(exc).strip().splitlines()[0]}"
+                bare = None
+            return clock() - t
+
         for n, batch in enumerate(batches):
             if bare is not None and n % 2:
-                t = clock()
-                bare.step(decoded[n])
-                raw += clock() - t
+                raw += bare_step(n)
             t = clock()
             feed_batch(backend, batch)
             ours += clock() - t
             if bare is not None and not n % 2:
-                t = clock()
-                bare.step(decoded[n])
-                raw += clock() - t
+                raw += bare_step(n)
             if progress is not None:
                 progress(n + 1, len(batches))
         t = clock()
         summary = backend.close()
         close_s = clock() - t
-        result = Pass(ours, close_s)
+        result = Pass(ours, close_s, raw_failed=failed)
         if bare is not None:
             t = clock()
             estimate = bare.finish()
@@ -238,7 +248,9 @@ def run(
     )
     if repeat > 1:
         out["total_runs_s"] = [p.total_s for p in passes]
-    if baseline:
+    if baseline and mid.raw_failed:
+        out.update(raw_isam2_failed=mid.raw_failed, baseline_timing="lockstep")
+    elif baseline:
         out.update(
             raw_isam2_error=mid.raw_error,
             raw_isam2_total_s=mid.raw_s,
