@@ -15,7 +15,7 @@ import gtsam
 
 from factors.builders import gaussian_noise, pose3_from_msg, robust_estimator
 from factors.records import RobustKernelKind
-from frontends.posegraph import plan, read_pose_graph, stream
+from frontends.posegraph import PoseGraph, plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.config import Config, Initialization
@@ -101,12 +101,16 @@ def decoded_stream(batches: list[list[tuple[str, bytes]]]) -> list[list]:
 
 def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int]) -> gtsam.Values:
     """Compose odometry along the streaming order (ignoring any vertex values in the file)."""
-    graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    return odometry_values(read_pose_graph(path, cfg.graph.planar_lift_sigma), key_of)
+
+
+def odometry_values(graph: PoseGraph, key_of: Callable[[int], int]) -> gtsam.Values:
+    """Poses composed along the streaming order's odometry; a chain starts at its vertex (identity without one)."""
     values = gtsam.Values()
     for step in plan(graph):
         e = step.odometry
         if e is None:
-            T = pose3_from_msg(step.T_world_guess) if step.pose_id in graph.vertices else gtsam.Pose3()
+            T = pose3_from_msg(step.T_world_guess)
         elif e.j == step.pose_id:
             T = values.atPose3(key_of(e.i)).compose(pose3_from_msg(e.T_i_j))
         else:

@@ -32,7 +32,7 @@ from frontends.posegraph import Edge, PoseGraph, plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.bench.loops import ate_m
-from msn_backend.bench.pgo import feed
+from msn_backend.bench.pgo import feed, odometry_values
 from msn_backend.config import Config
 from msn_backend.loops import gates
 from msn_backend.loops.closer import LoopStatus
@@ -133,21 +133,6 @@ def write_g2o(graph: PoseGraph, path: str | Path) -> None:
 
 
 # -- scoring ---------------------------------------------------------------------------------------------
-
-
-def odometry_values(graph: PoseGraph, key: Callable[[int], int]) -> gtsam.Values:
-    """Poses composed along the streaming order's odometry (the start of every baseline)."""
-    values = gtsam.Values()
-    for step in plan(graph):
-        e = step.odometry
-        if e is None:
-            T = pose3_from_msg(step.T_world_guess)
-        elif e.j == step.pose_id:
-            T = values.atPose3(key(e.i)).compose(pose3_from_msg(e.T_i_j))
-        else:
-            T = values.atPose3(key(e.j)).compose(pose3_from_msg(e.T_i_j).inverse())
-        values.insert(key(step.pose_id), T)
-    return values
 
 
 def file_graph(

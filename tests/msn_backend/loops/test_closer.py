@@ -46,10 +46,10 @@ class Robot:
                             covariance=np.diag(sigma**2).ravel().tolist())  # fmt: skip
 
 
-def run(cfg, gt, loops, seed=0):
-    """Stream the chain (one commit per pose) with the given loops {query index: [(match, T_query_match)]}."""
+def stream(cfg, gt, loops, seed=0, run_dir=None, close=True, workers=False):
+    """The chain pose by pose (one commit each) with loops {query index: [(match, T_query_match, sigma)]}."""
     robot = Robot(seed=seed)
-    backend = Backend.create(cfg, None, workers=False)
+    backend = Backend.create(cfg, run_dir, workers=workers)
     T = gt[0]
     backend.submit(robot.keyframe(0, T))
     backend.commit()
@@ -58,11 +58,17 @@ def run(cfg, gt, loops, seed=0):
         T = T.compose(z)
         backend.submit(robot.keyframe(i, T))
         backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
-        for j, T_ij in loops.get(i, []):
-            backend.submit(robot.relative(i, j, T_ij, LOOP_SIGMA, RelativeKind.LOOP))
+        for j, T_ij, sigma in loops.get(i, []):
+            backend.submit(robot.relative(i, j, T_ij, sigma, RelativeKind.LOOP))
         backend.commit()
-    backend.close()
+    if close:
+        backend.close()
     return backend
+
+
+def run(cfg, gt, loops, seed=0):
+    """:func:`stream` with loops {query index: [(match, T_query_match)]} at ``LOOP_SIGMA``, closed at the end."""
+    return stream(cfg, gt, {i: [(j, T, LOOP_SIGMA) for j, T in ls] for i, ls in loops.items()}, seed)
 
 
 @pytest.fixture

@@ -16,27 +16,7 @@ from msn_backend.loops import gates
 from msn_backend.loops.closer import LoopLayer, LoopStatus
 from msn_backend.schema import EventKind, RelativeKind
 from tests.conftest import data_file
-from tests.msn_backend.loops.test_closer import LOOP_SIGMA, ODO_SIGMA, Robot, circle, noisy
-
-
-def stream(cfg, gt, loops, seed=0, run_dir=None, close=True, workers=False):
-    """The circle pose by pose (one commit each) with loops {query index: [(match, T_query_match, sigma)]}."""
-    robot = Robot(seed=seed)
-    backend = Backend.create(cfg, run_dir, workers=workers) if run_dir else Backend.create(cfg, None, workers=workers)
-    T = gt[0]
-    backend.submit(robot.keyframe(0, T))
-    backend.commit()
-    for i in range(1, len(gt)):
-        z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
-        T = T.compose(z)
-        backend.submit(robot.keyframe(i, T))
-        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
-        for j, T_ij, sigma in loops.get(i, []):
-            backend.submit(robot.relative(i, j, T_ij, sigma, RelativeKind.LOOP))
-        backend.commit()
-    if close:
-        backend.close()
-    return backend
+from tests.msn_backend.loops.test_closer import LOOP_SIGMA, ODO_SIGMA, Robot, circle, noisy, stream
 
 
 def status_of(backend):
