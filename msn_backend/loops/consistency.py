@@ -43,8 +43,6 @@ TRIAL = 10
 START = 25
 """Iterations of a start's solve: it only has to find the basin (with hundreds of conflicting loops, a solve to
 convergence took minutes on CSAIL); the proposal's own solves finish the job."""
-ARRIVAL_CHUNK = 50
-"""Proposed loops added at a time by the arrival-order start (only with more of them than this)."""
 CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
 
@@ -178,8 +176,7 @@ def check(
     but did not add (held for this check, waiting for or refused by PCM for want of company); ``initial`` holds
     every key. The starts: the plain solve of the live set; that of the live set with the proposed loops (a loop
     that closes a drift alone passes no other test: the residual of a loop left out is that of its innovation);
-    that of all candidates; robust solves (DCS, ``phi``) from the estimate and from the loop-free optimum; and,
-    with many proposed loops, the live set grown by them in the order they came (:func:`in_arrival_order`). At
+    that of all candidates; and robust solves (DCS, ``phi``) from the estimate and from the loop-free optimum. At
     each, the loops that agree (d2 under :func:`threshold` of ``limit`` and ``fence``, one threshold for all) make a
     proposal: the plain solve over ``base`` and them, grown to what agrees with it and pruned of what agrees only
     barely while its cost (:attr:`_Proposal.cost`) falls. The lowest cost wins, the live set on a tie. A robust
@@ -241,22 +238,6 @@ def check(
             out[i] = gates.gate_d2(pose3_from_msg(r.measurement), cov, T_est, gates.relative_covariance(T_est, joint))
         return out
 
-    def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
-        """The proposed loops added to the live set a chunk at a time, in the order they came, each chunk's kept
-        where it agrees with the solution with it: what the live map would have done had it not held them.
-
-        When the live map is far behind (a fast stream, a check at the end of it), every other start sees a
-        drift that no held loop agrees with yet, and from there no set grows (KITTI 05 in the simulator: the
-        live set won, 618 of 627 true loops refused)."""
-        inliers, values = list(live), initial
-        for k in range(0, len(more), ARRIVAL_CHUNK):
-            trial = sorted(inliers + more[k : k + ARRIVAL_CHUNK])
-            values = lm_of(base + [candidates[i] for i in trial], values, TRIAL)
-            d2 = residuals(values)
-            t_k = threshold(d2, limit, fence)
-            inliers = [i for i in trial if d2[i] <= t_k]
-        return values
-
     # Where each proposal starts: its solution, and the d2 of every candidate there.
     starts: list[tuple[str, gtsam.Values, list[float]]] = []
 
@@ -284,8 +265,6 @@ def check(
     # Every loop at once, each with the weight it was sent with: the majority pulls the solution its way, which is
     # how true loops refused against a map that a false one had bent (the gate refuses them all then) win back.
     attempt("all", lambda: lm_of(base + candidates, initial, START))
-    if len(more) > ARRIVAL_CHUNK:
-        attempt("arrival", lambda: in_arrival_order(live, more))
     if not starts:
         raise ConsistencyError(f"no start could be solved: {attempts}")
     # One scale for all: the least bent solution's. A solution bent by false loops inflates every residual, and
