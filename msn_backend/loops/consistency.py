@@ -43,6 +43,10 @@ TRIAL = 10
 START = 25
 """Iterations of a start's solve: it only has to find the basin (with hundreds of conflicting loops, a solve to
 convergence took minutes on CSAIL); the proposal's own solves finish the job."""
+ARRIVAL_CHUNK = 50
+"""Held loops added at a time by the arrival-order start (only with more of them than this)."""
+ARRIVAL_SHARE = 0.5
+"""The arrival-order start is tried when the best proposal leaves out more than this share of the held loops."""
 CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
 
@@ -58,7 +62,7 @@ class Verdict:
     limit: float
     """The classification's threshold on ``d2`` (:func:`threshold`)."""
     start: str
-    """Which proposal won: live, live_proposed, robust_estimate, robust_odometry or all."""
+    """Which proposal won: live, live_proposed, robust_estimate, robust_odometry, all or arrival."""
     consensus: float
     """How many candidates agree with ``values``."""
     attempts: dict[str, str] = field(default_factory=dict)
@@ -238,6 +242,18 @@ def check(
             out[i] = gates.gate_d2(pose3_from_msg(r.measurement), cov, T_est, gates.relative_covariance(T_est, joint))
         return out
 
+    def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
+        """The held loops added to the live set a chunk at a time, in the order they came, each chunk kept where
+        it agrees with the solution with it."""
+        inliers, values = list(live), initial
+        for k in range(0, len(more), ARRIVAL_CHUNK):
+            trial = sorted(inliers + more[k : k + ARRIVAL_CHUNK])
+            values = lm_of(base + [candidates[i] for i in trial], values, TRIAL)
+            d2 = residuals(values)
+            t_k = threshold(d2, limit, fence)
+            inliers = [i for i in trial if d2[i] <= t_k]
+        return values
+
     # Where each proposal starts: its solution, and the d2 of every candidate there.
     starts: list[tuple[str, gtsam.Values, list[float]]] = []
 
@@ -282,13 +298,13 @@ def check(
 
     proposals: list[_Proposal] = []
     seen: set[tuple[int, ...]] = set()
-    starts.sort(key=lambda s: start_cost(s[1], s[2]))  # the most promising first; stable: the live set on ties
-    for name, values, d2 in starts:
+
+    def propose(name: str, values: gtsam.Values, d2: list[float]) -> None:
         best: _Proposal | None = None
         inliers = [i for i, v in enumerate(d2) if v <= t]
         if tuple(inliers) in seen:  # two starts that agree on the set make the same proposal
             attempts[name] = "same set as an earlier proposal"
-            continue
+            return
         seen.add(tuple(inliers))
         started = time.perf_counter()
         try:
@@ -328,6 +344,22 @@ def check(
                 f" ({time.perf_counter() - started:.2f} s)"
             )
             proposals.append(best)
+
+    starts.sort(key=lambda s: start_cost(s[1], s[2]))  # the most promising first; stable: the live set on ties
+    for name, values, d2 in starts:
+        propose(name, values, d2)
+    # The fallback start: the live map far behind (a fast stream, the check at its end) shows every other start a
+    # drift that no held loop agrees with, and no set grows from there (the KITTI 05 simulator: the live set won,
+    # 618 of 627 true loops refused). Grown by the held loops in the order they came, the live set follows what
+    # the live map would have done. Only then: as one start among the others it won on smallGrid3D, now and then,
+    # with four true loops out.
+    if proposals and len(more) > ARRIVAL_CHUNK:
+        leading = min(proposals, key=lambda p: p.cost)
+        if sum(leading.d2[i] > t for i in more) > ARRIVAL_SHARE * len(more):
+            before = len(starts)
+            attempt("arrival", lambda: in_arrival_order(live, more))
+            if len(starts) > before:
+                propose(*starts[-1])
     if not proposals:
         raise ConsistencyError(f"no proposal could be solved: {attempts}")
     best = min(proposals, key=lambda p: p.cost)  # the first of equals: the live set
