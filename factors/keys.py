@@ -46,16 +46,32 @@ class KeyScheme:
             self._robot_of[label] = robot
         return label
 
+    def peek_label(self, robot: str) -> str:
+        """The label ``robot`` has or would get next, without handing it out (a message may still be refused)."""
+        label = self._label_of.get(robot)
+        if label is not None:
+            return label
+        if len(self._label_of) >= len(ROBOT_LABELS):
+            raise KeySchemeError(f"more than {len(ROBOT_LABELS)} robots in one graph")
+        return ROBOT_LABELS[len(self._label_of)]
+
+    def peek_pose(self, robot: str, kf_id: int) -> int:
+        """:meth:`pose` without handing out a label to a new robot."""
+        return self._key(POSE_CHR, robot, kf_id, self.peek_label(robot))
+
+    def peek_submap(self, robot: str, submap_id: int) -> int:
+        return self._key(SUBMAP_CHR, robot, submap_id, self.peek_label(robot))
+
     def pose(self, robot: str, kf_id: int) -> int:
         return self._key(POSE_CHR, robot, kf_id)
 
     def submap(self, robot: str, submap_id: int) -> int:
         return self._key(SUBMAP_CHR, robot, submap_id)
 
-    def _key(self, chr_: str, robot: str, index: int) -> int:
+    def _key(self, chr_: str, robot: str, index: int, label: str | None = None) -> int:
         if not 0 <= index <= MAX_INDEX:
             raise KeySchemeError(f"index {index} outside [0, 2^48)")
-        return gtsam.LabeledSymbol(ord(chr_), ord(self.label(robot)), index).key()
+        return gtsam.LabeledSymbol(ord(chr_), ord(label or self.label(robot)), index).key()
 
     def decode(self, key: int) -> tuple[str, str, int]:
         """key -> (kind character, robot name, index)."""

@@ -48,7 +48,7 @@ def cmd_graph(args: argparse.Namespace) -> int:
     if summary is None:
         return 1
     print(json.dumps(summary))
-    return 0 if summary["all_acked"] else 1
+    return 0 if summary["all_acked"] and not summary["refused"] else 1
 
 
 def _streamed(label: str, send) -> dict | None:
@@ -118,9 +118,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     )
     if sent is None:
         return 1
-    summary.update({k: sent[k] for k in ("all_acked", "acked_seq", "resent", "send_s", "total_s", "msgs_per_s")})
+    keep = ("all_acked", "acked_seq", "resent", "refused", "send_s", "total_s", "msgs_per_s")
+    summary.update({k: sent[k] for k in keep})
     print(json.dumps(summary))
-    return 0 if summary["all_acked"] else 1
+    return 0 if summary["all_acked"] and not summary["refused"] else 1
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

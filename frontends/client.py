@@ -14,6 +14,7 @@ waited too long, the outbox is sent again; the backend de-duplicates on ``(sourc
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -23,8 +24,11 @@ import msgspec
 import zenoh
 
 from msn_backend import schema
-from msn_backend.schema import Ack, Event, PoseUpdate
-from msn_backend.wire import Keys, client_config, inbound_kind
+from msn_backend.schema import Ack, Event, EventKind, PoseUpdate
+from msn_backend.wire import Keys, inbound_kind, open_client
+
+log = logging.getLogger(__name__)
+MAX_REFUSALS_LOGGED = 20
 
 
 class BackendClient:
@@ -39,7 +43,12 @@ class BackendClient:
         on_pose_update: Callable[[PoseUpdate], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
         first_seq: int = 0,
+        connect_wait_s: float | None = None,
+        on_ack: Callable[[int], None] | None = None,
     ):
+        """``connect_wait_s``: how long to wait for a reachable backend at start (None: as long as it takes);
+        ``on_ack``: called with each new acknowledged seq (on Zenoh's thread: keep it short)."""
+        self.on_ack = on_ack
         self.robot = robot
         self.source = source or f"{robot}-frontend"
         self.keys = Keys(prefix)
@@ -53,8 +62,10 @@ class BackendClient:
         self._acked_cv = threading.Condition(self._lock)
         self.backend_online = threading.Event()
         self.resends = 0
+        self.refused: list[Event] = []
+        """The backend's refusals of this client's messages, with their reasons (also logged as warnings)."""
         # client_config: client mode, multicast and gossip scouting off, only the given (loopback) endpoints.
-        self._session = zenoh.open(client_config(connect))
+        self._session = open_client(connect, connect_wait_s)
         self._token = self._session.liveliness().declare_token(self.keys.alive(robot, self.source))
         self._subs = [
             self._session.declare_subscriber(self.keys.out(robot, "ack"), self._on_ack),
@@ -149,14 +160,26 @@ class BackendClient:
                 for seq in [s for s in self._outbox if s <= ack.seq]:
                     del self._outbox[seq]
                 self._acked_cv.notify_all()
+        if self.on_ack is not None:
+            self.on_ack(ack.seq)
 
     def _on_poses(self, sample: zenoh.Sample) -> None:
         if self.on_pose_update is not None:
             self.on_pose_update(schema.decode(sample.payload.to_bytes(), PoseUpdate))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = schema.decode(sample.payload.to_bytes(), Event)
+        except schema.SchemaError:
+            return
+        if ev.kind is EventKind.INPUT_REJECTED and ev.source == self.source:
+            self.refused.append(ev)
+            if len(self.refused) <= MAX_REFUSALS_LOGGED:
+                log.warning("refused by the backend: %s", ev.message)
+            elif len(self.refused) == MAX_REFUSALS_LOGGED + 1:
+                log.warning("more refusals follow; not logging them one by one")
         if self.on_event is not None:
-            self.on_event(schema.decode(sample.payload.to_bytes(), Event))
+            self.on_event(ev)
 
     def _on_backend(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:

@@ -53,6 +53,7 @@ def stream_batches_to_backend(
             "acked_seq": client.acked,
             "all_acked": ok,
             "resent": client.resends,
+            "refused": len(client.refused),
             "send_s": sent_s,
             "total_s": total_s,
             "msgs_per_s": n_msgs / total_s if total_s > 0 else 0.0,

@@ -36,7 +36,8 @@ from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme, KeySchemeError
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
-from msn_backend.graph.core import GraphCore, UpdateResult
+from msn_backend.graph.core import GraphCore, GraphCoreError, UpdateResult
+from msn_backend.graph.latency import LatencySketch
 from msn_backend.graph.refine import (
     RefinementWorker,
     arrays_to_values,
@@ -61,8 +62,10 @@ from msn_backend.storage.journal import (
     CommitEntry,
     Journal,
     JournalContents,
+    JournalWriteError,
     MessageEntry,
     RefinementEntry,
+    RefusalEntry,
 )
 from msn_backend.storage.session import CONFIG, KeyframeInfo, LoopAudit, SessionDir, Snapshot
 from msn_backend.submaps.allocation import AllocationReason, Allocator
@@ -77,11 +80,17 @@ cost a fast stream more than its updates)."""
 
 
 class InputRejected(ValueError):
-    """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...)."""
+    """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...).
 
-    def __init__(self, msg: object, field: str, reason: str):
+    ``final``: refused for good (journaled, covered by the ack, a re-send is a duplicate). A refusal that later
+    input can lift (a loop to another source's keyframe that has not arrived yet) is not final: the message
+    stays unacknowledged and its front-end sends it again.
+    """
+
+    def __init__(self, msg: object, field: str, reason: str, *, final: bool = True):
         self.field = field
         self.reason = reason
+        self.final = final
         name = type(msg).__name__
         where = f"{getattr(msg, 'source', '?')}#{getattr(msg, 'seq', '?')}"
         super().__init__(f"{name} {where}: {field}: {reason}")
@@ -144,6 +153,8 @@ class Stats:
     """Refused loops it put in."""
     confirmations: int = 0
     """Held (or waiting) loops it put in."""
+    quarantined: int = 0
+    """Records left out because the graph could not take them even after damping."""
 
 
 def _audit(lp: Loop) -> LoopAudit:
@@ -180,7 +191,8 @@ class Backend:
         self.stats = Stats()
         self.events: deque[Event] = deque(maxlen=10_000)
         self.on_event: Callable[[Event], None] | None = None
-        self.update_latencies_s: list[float] = []
+        self.latency = LatencySketch()
+        """Update latencies (percentiles in fixed memory)."""
         self._next_record_id = 0
         # Per source, seq -> crc32 of the accepted message, to tell an exact re-send from a reused seq. Kept for
         # the last DIGEST_WINDOW seqs below the ack point, so memory stays bounded on long sessions.
@@ -188,6 +200,13 @@ class Backend:
         self._digests_pruned: dict[str, int] = {}
         self.sources: dict[str, str] = {}
         """Every source seen, with the robot it speaks for (where its acks go)."""
+        self.owners: dict[str, str] = {}
+        """Robot -> the source that sent its first keyframe: only it may send the robot's keyframes and odometry."""
+        self._refused_keyframes: dict[tuple[str, int], str] = {}  # (robot, id) -> why (what refers to it is refused)
+        self.duplicate_sources: set[str] = set()
+        """Sources that re-sent something already acknowledged since the service last looked (it acks them again)."""
+        self.storage_error: str | None = None
+        """Why the journal cannot be written, while it cannot."""
         self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
         self._robots_with_prior: set[str] = set()
         self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
@@ -197,6 +216,7 @@ class Backend:
         self.submap_anchors: dict[tuple[str, int], int] = {}
         """(robot, submap id) -> its anchor keyframe id."""
         self._replaying = False
+        self._replay_quarantine: set[int] = set()  # record ids the journaled commit being replayed left out
         self._flush_loops = False
         self._last_refine_start = -np.inf
         self._last_worker_check = -np.inf
@@ -262,9 +282,13 @@ class Backend:
                 if isinstance(entry, MessageEntry):
                     self.submit(schema.decode(entry.data, entry.message_type), raw=entry.data)
                 elif isinstance(entry, CommitEntry):
+                    self._replay_quarantine = set(entry.quarantined)
                     self.commit()
                 elif isinstance(entry, RefinementEntry):
                     self._apply_refinement(entry)
+                elif isinstance(entry, RefusalEntry):
+                    self.stats.rejected += 1
+                    self._apply_refusal(entry)
             self.commit()
         finally:
             self._replaying = False
@@ -312,11 +336,27 @@ class Backend:
         summary = self.summary()
         if self.session is not None:
             self.write_snapshot()
-            self.write_trajectories()
-            self.session.write_summary(summary)
+            try:
+                self.write_trajectories()
+                self.session.write_summary(summary)
+            except OSError as exc:  # the journal has it all: serve --resume writes them again
+                log.error("cannot write the session's trajectories and summary: %s", exc)
         if self.journal is not None:
             self.journal.close()
         return summary
+
+    def abort(self) -> None:
+        """Stop at once after a fatal error: no final refinement, no outputs; the journal keeps what it has
+        (what was acknowledged is durable) and the worker process is killed."""
+        if self._closed:
+            return
+        self._closed = True
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            worker.kill()
+            worker.close(cancel=True)
+        if self.journal is not None:
+            self.journal.close()
 
     def wait_ready(self) -> None:
         """Block until the refinement worker has booted (its imports take a core for a second or so)."""
@@ -338,45 +378,58 @@ class Backend:
     def submit(self, msg: schema.InboundMessage, raw: bytes | None = None) -> SubmitStatus:
         """Accept one validated message: de-duplicate, check against the graph, journal, turn into records.
 
-        Raises :class:`InputRejected` (nothing is journaled or changed) when the message cannot be used.
+        Raises :class:`InputRejected` when the message cannot be used: nothing of it is kept, and a final
+        refusal is journaled so that the ack covers its seq. Everything that can refuse runs before the journal
+        append (:meth:`_records_for` changes no state); what runs after it cannot refuse, so a replay of the
+        journal accepts exactly what was accepted live. While the journal cannot be written (a full disk), new
+        input is refused without being kept or acknowledged: its front-end sends it again.
         """
         raw = raw if raw is not None else schema.encode(msg)
         digest = zlib.crc32(raw)
         if self.seqs.seen(msg.source, msg.seq):
             if self._digests.get(msg.source, {}).get(msg.seq, digest) != digest:
-                self.stats.rejected += 1
                 exc = InputRejected(
                     msg, "seq", f"seq {msg.seq} of {msg.source} was already used by a different message"
                 )
-                self.emit(
-                    EventKind.INPUT_REJECTED, str(exc), robot=msg.robot, source=msg.source, seq=msg.seq, field="seq"
-                )
+                self.stats.rejected += 1
+                self._emit_refusal(msg, exc)
                 raise exc
             self.stats.duplicates += 1
+            self.duplicate_sources.add(msg.source)
             return SubmitStatus.DUPLICATE
+        if self.journal is not None and not self._replaying and not self._storage_ok():
+            exc = InputRejected(msg, "storage", f"{self.storage_error}; not acknowledged, send it again", final=False)
+            self.stats.rejected += 1
+            self._emit_refusal(msg, exc)
+            raise exc
         try:
             try:
                 records, keyframe = self._records_for(msg)
             except KeySchemeError as exc:  # an id or a robot the key scheme cannot hold (e.g. nanosecond ids)
                 raise InputRejected(msg, "id", str(exc)) from exc
+            except (InputRejected, SchemaError):
+                raise
+            except Exception as exc:  # a bug or an input nobody foresaw: this message is refused, not the service
+                log.exception("checking %s %s#%s failed", type(msg).__name__, msg.source, msg.seq)
+                raise InputRejected(msg, "internal", f"{type(exc).__name__}: {exc}") from exc
         except (InputRejected, SchemaError) as exc:
-            self.stats.rejected += 1
-            self.emit(
-                EventKind.INPUT_REJECTED,
-                str(exc),
-                robot=msg.robot,
-                source=msg.source,
-                seq=msg.seq,
-                field=getattr(exc, "field", ""),
-            )
+            self._refuse(msg, digest, exc)
             raise
         if self.journal is not None and not self._replaying:
-            self.journal.append(MessageEntry(type(msg).__name__, raw))
-            self._journal_entries += 1
+            self._append(MessageEntry(type(msg).__name__, raw))
+        self._accept(msg, digest, records, keyframe)
+        return SubmitStatus.ACCEPTED
+
+    def _accept(
+        self, msg: schema.InboundMessage, digest: int, records: list[FactorRecord], keyframe: KeyframeState | None
+    ) -> None:
+        """The state a journaled message changes. Nothing here may refuse it (see :meth:`submit`)."""
         self.seqs.add(msg.source, msg.seq)
         self._remember(msg.source, msg.seq, digest)
         self.sources.setdefault(msg.source, msg.robot)
         if keyframe is not None:
+            self.keys.label(keyframe.robot)  # a new robot's label, now that its first keyframe is in
+            self.owners.setdefault(keyframe.robot, msg.source)
             self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
             self._allocate(keyframe)
             if records and records[0].kind is FactorKind.PRIOR:  # the gauge prior of a robot's first keyframe
@@ -392,11 +445,88 @@ class Backend:
                 if ra == rb:
                     self.loops.note_odometry(ra, ia, ib, pose3_from_msg(msg.T_from_to), np.asarray(msg.covariance))
         self._next_record_id += len(records)
-        self._propose_loops(msg, keyframe)
+        try:
+            self._propose_loops(msg, keyframe)
+        except Exception as exc:  # noqa: BLE001 - the message stays; only its loop evidence is lost
+            log.exception("loop evidence of %s %s#%s dropped", type(msg).__name__, msg.source, msg.seq)
+            self.emit(
+                EventKind.LOOP_REJECTED,
+                f"loop evidence of {type(msg).__name__} {msg.source}#{msg.seq} dropped: {type(exc).__name__}: {exc}",
+                robot=msg.robot,
+                source=msg.source,
+                seq=msg.seq,
+                layer="internal",
+            )
         self.stats.messages += 1
         self.uncommitted += 1
         self.uncommitted_keyframes += isinstance(msg, Keyframe)
-        return SubmitStatus.ACCEPTED
+
+    def _refuse(self, msg: schema.InboundMessage, digest: int, exc: InputRejected | SchemaError) -> None:
+        """Report a refusal; a final one is journaled and its seq counts as handled (the ack covers it)."""
+        self.stats.rejected += 1
+        self._emit_refusal(msg, exc)
+        if not getattr(exc, "final", True) or self._replaying:
+            return
+        entry = RefusalEntry(
+            msg.source, msg.seq, msg.robot, type(msg).__name__, digest, getattr(exc, "field", ""),
+            getattr(exc, "reason", str(exc)), msg.id if isinstance(msg, Keyframe) else -1,
+        )  # fmt: skip
+        if self.journal is not None:
+            self._append(entry)
+        self._apply_refusal(entry)
+
+    def _apply_refusal(self, entry: RefusalEntry) -> None:
+        if entry.keyframe_id >= 0:
+            self._refused_keyframes.setdefault((entry.robot, entry.keyframe_id), f"{entry.source}#{entry.seq}")
+        self.seqs.add(entry.source, entry.seq)
+        self._remember(entry.source, entry.seq, entry.digest)
+        self.sources.setdefault(entry.source, entry.robot)
+
+    def _emit_refusal(self, msg: schema.InboundMessage, exc: Exception) -> None:
+        self.emit(
+            EventKind.INPUT_REJECTED,
+            str(exc),
+            robot=msg.robot,
+            source=msg.source,
+            seq=msg.seq,
+            field=getattr(exc, "field", ""),
+            final=int(getattr(exc, "final", True)),
+        )
+
+    def _append(self, entry) -> None:
+        """Journal one entry. A write that fails (a full disk) keeps it buffered, in order (see
+        :meth:`Journal.append`): the entry counts, new input is refused until the journal can be written."""
+        try:
+            self.journal.append(entry)
+        except JournalWriteError as exc:
+            self._storage_failed(exc)
+        self._journal_entries += 1
+
+    def _storage_failed(self, exc: Exception) -> None:
+        if self.storage_error is None:
+            log.error("%s; new input is refused (unacknowledged) until it can be written again", exc)
+            self.emit(EventKind.STORAGE, f"{exc}; new input is refused (unacknowledged) until it can be written again")
+        self.storage_error = str(exc)
+
+    def _storage_ok(self) -> bool:
+        """Whether the journal takes input: after a failure, whether what it buffered can be written now."""
+        if self.storage_error is None:
+            return True
+        try:
+            self.journal.sync()
+        except JournalWriteError as exc:
+            self.storage_error = str(exc)
+            return False
+        self.storage_error = None
+        log.warning("the journal can be written again; taking input")
+        self.emit(EventKind.STORAGE, "the journal can be written again; taking input")
+        return True
+
+    def _sync_async(self) -> None:
+        try:
+            self.journal.sync_async()
+        except JournalWriteError as exc:
+            self._storage_failed(exc)
 
     # -- loop closure -------------------------------------------------------------------------------------
 
@@ -538,9 +668,15 @@ class Backend:
 
     def _kf(self, msg: object, robot: str, kf_id: int, field: str) -> KeyframeState:
         kf = self.keyframes.get((robot, kf_id))
-        if kf is None:
-            raise InputRejected(msg, field, f"unknown keyframe {robot}/{kf_id} (send its Keyframe first)")
-        return kf
+        if kf is not None:
+            return kf
+        refused = self._refused_keyframes.get((robot, kf_id))
+        if refused is not None:
+            raise InputRejected(msg, field, f"keyframe {robot}/{kf_id} was refused (as {refused})")
+        # Its owner sends in order: what it has not sent yet it never will. Another source's keyframe may come.
+        final = self.owners.get(robot) == getattr(msg, "source", None)
+        reason = f"unknown keyframe {robot}/{kf_id} (send its Keyframe first)"
+        raise InputRejected(msg, field, reason if final else reason + "; not acknowledged until it comes", final=final)
 
     def _records_for(self, msg: schema.InboundMessage) -> tuple[list[FactorRecord], KeyframeState | None]:
         """Records a message adds; raises InputRejected without touching any state."""
@@ -551,7 +687,13 @@ class Backend:
                 if existing.stamp_ns == msg.stamp_ns and existing.T_world_cam == msg.T_world_cam:
                     return [], None
                 raise InputRejected(msg, "id", f"keyframe {msg.robot}/{msg.id} already exists with different content")
-            key = self.keys.pose(msg.robot, msg.id)
+            key = self.keys.peek_pose(msg.robot, msg.id)  # the robot's label is handed out once it is accepted
+            owner = self.owners.get(msg.robot)
+            if owner is not None and owner != msg.source:
+                raise InputRejected(
+                    msg, "source", f"robot {msg.robot}'s keyframes come from source {owner}, not {msg.source} "
+                    "(give this front-end a robot name of its own)",
+                )  # fmt: skip
             kf = KeyframeState(msg.robot, msg.id, key, msg.stamp_ns, msg.T_world_cam)
             # What loop closure will need from it, checked now: nothing may fail after the message is journaled.
             try:
@@ -583,6 +725,12 @@ class Backend:
             (ra, ia), (rb, ib) = schema.endpoints(msg)
             a = self._kf(msg, ra, ia, "from_id")
             b = self._kf(msg, rb, ib, "to_id")
+            owner = self.owners.get(ra)
+            if msg.kind is RelativeKind.ODOMETRY and owner != msg.source:
+                raise InputRejected(
+                    msg, "source", f"odometry of robot {ra} comes from source {owner}, not {msg.source} "
+                    "(other sources may send loops)",
+                )  # fmt: skip
             if msg.kind is RelativeKind.LOOP and not self.cfg.loops.trust_frontend_loops:
                 return [], None  # the loop closer decides on it (submit -> _propose_loops)
             rec = record_from_relative(self._next_record_id, msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
@@ -618,7 +766,7 @@ class Backend:
         sigma = self.cfg.submaps.anchor_sigma
         identity = schema.Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
         origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
-        key_submap = self.keys.submap(msg.robot, allocator.count)
+        key_submap = self.keys.peek_submap(msg.robot, allocator.count)
         return [anchor_record(record_id, kf.key, key_submap, identity, isotropic(sigma, sigma), origin=origin)]
 
     def _allocate(self, kf: KeyframeState) -> None:
@@ -695,27 +843,97 @@ class Backend:
         self._verdict_waiting = False
         journaling = self.journal is not None and not self._replaying
         if journaling:  # group commit: the disk works while iSAM2 does
-            self.journal.sync_async()
+            self._sync_async()
             self._ack_points.append((self.journal.appended, dict(self.seqs.contiguous)))
         had_loops = self.loops.pending > 0
         accepted = self._decide_loops(flush=self._flush_loops) if had_loops else []
         ready, values = self._initial_values()
         result = None
+        quarantined: list[int] = []
         if ready:
             ready, remove = self._join_robots(ready)
-            result = self.core.update(ready, values, remove=remove)
-            self._post_check(accepted)
+            result, quarantined = self._update(ready, values, remove)
+        if result is not None:
+            self._post_check([lp for lp in accepted if lp.record_id not in quarantined])
             self._emit_recoveries(result)
             self.stats.updates += 1
-        if journaling and (result is not None or had_loops):  # loop decisions happen at commits: replay them
-            self.journal.append(CommitEntry(self.core.version))
-            self._journal_entries += 1
+        if journaling and (result is not None or had_loops or quarantined):  # loop decisions happen at commits
+            self._append(CommitEntry(self.core.version, quarantined))
         if result is not None and not self._replaying:
-            self.update_latencies_s.append(time.perf_counter() - t0)
+            self.latency.add(time.perf_counter() - t0)
             self._pending_housekeeping = True
             if housekeeping:
                 self.housekeeping()
         return result
+
+    def _update(
+        self, ready: list[FactorRecord], values: dict[int, gtsam.Pose3], remove: list[int]
+    ) -> tuple[UpdateResult | None, list[int]]:
+        """The iSAM2 update of a commit, and the ids of the records it quarantined.
+
+        A batch the graph cannot take even after damping (:class:`GraphCoreError`; the core is as before it) is
+        taken one record at a time, and a record that fails alone is quarantined: left out, its message told
+        why. Journaled with the commit, the same records are left out on replay, which then goes one at a time
+        too, as the live graph did: a session always resumes.
+        """
+        skip = self._replay_quarantine
+        self._replay_quarantine = set()
+        if not skip:
+            try:
+                return self.core.update(ready, values, remove=remove), []
+            except GraphCoreError as exc:
+                log.warning("update of %d records failed (%s); adding them one at a time", len(ready), exc)
+        t0 = time.perf_counter()
+        quarantined: list[int] = []
+        results: list[UpdateResult] = []
+        for r in ready:
+            if r.id in skip:
+                self._quarantine(r, "left out as when it was journaled")
+                quarantined.append(r.id)
+                continue
+            new = {k: values[k] for k in r.keys if k in values and not self.core.has_key(k)}
+            try:
+                results.append(self.core.update([r], new))
+            except GraphCoreError as exc:
+                self._quarantine(r, str(exc))
+                quarantined.append(r.id)
+        if remove:  # weak gauge priors of robots that joined the map: out once their links are in
+            try:
+                results.append(self.core.update(remove=remove))
+            except GraphCoreError as exc:
+                log.warning("weak gauge priors %s kept: %s", remove, exc)
+        if not results:
+            return None, quarantined
+        return (
+            UpdateResult(
+                version=self.core.version,
+                added_records=[i for u in results for i in u.added_records],
+                removed_records=[i for u in results for i in u.removed_records],
+                duration_s=time.perf_counter() - t0,
+                recoveries=[k for u in results for k in u.recoveries],
+                new_keys=sorted({k for u in results for k in u.new_keys}),
+                reeliminated=sum(u.reeliminated for u in results),
+            ),
+            quarantined,
+        )
+
+    def _quarantine(self, record: FactorRecord, why: str) -> None:
+        o = record.origin
+        self.stats.quarantined += 1
+        for lp in self.loops.loops:  # a loop the layers accepted: refused after all
+            if lp.record_id == record.id and lp.status is LoopStatus.ACCEPTED:
+                self.loops.reject_after_update([lp], f"quarantined: {why}")
+                self._report_loops([lp])
+        self.emit(
+            EventKind.INPUT_REJECTED,
+            f"{o.message} {o.source}#{o.seq}: its {record.kind.value} factor is quarantined (left out of the graph):"
+            f" {why}",
+            robot=o.robot,
+            source=o.source,
+            seq=o.seq,
+            field="quarantine",
+            record_id=record.id,
+        )
 
     @property
     def commit_wanted(self) -> bool:
@@ -864,8 +1082,7 @@ class Backend:
         self._back_off(applied)
         if applied:
             if self.journal is not None:
-                self.journal.append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
-                self._journal_entries += 1
+                self._append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
             self._emit_recoveries(self.core.reseed(candidate))
             self.stats.refinements_applied += 1
         self.emit(
@@ -987,8 +1204,7 @@ class Backend:
         )
         before = self.core.error()
         if self.journal is not None:
-            self.journal.append(entry)
-            self._journal_entries += 1
+            self._append(entry)
         self._apply_decisions(entry)
         self._back_off(applied=True)
         self.stats.refinements_applied += 1
@@ -1085,7 +1301,13 @@ class Backend:
         )
 
     def write_snapshot(self) -> None:
-        self.session.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
+        """A snapshot is a cache of the journal: one that cannot be written (a full disk) is skipped, said once."""
+        try:
+            self.session.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
+        except OSError as exc:
+            if self.storage_error is None:
+                self.emit(EventKind.STORAGE, f"cannot write a snapshot: {exc}")
+            log.error("cannot write a snapshot: %s", exc)
 
     def trajectories(self) -> dict[str, tuple[list[int], np.ndarray]]:
         """Per robot, keyframe stamps and [x y z qx qy qz qw] rows, ordered by stamp."""
@@ -1107,20 +1329,25 @@ class Backend:
         """Highest contiguous seq of ``source`` that is durable in the journal: what an Ack may cover."""
         if self.journal is None:
             return self.seqs.contiguous.get(source, -1)
-        self.journal.sync_async()  # whoever waits for acks keeps the group commit moving
+        self._sync_async()  # whoever waits for acks keeps the group commit moving
         durable = self.journal.durable
         while self._ack_points and self._ack_points[0][0] <= durable:
             self._acked = self._ack_points.popleft()[1]
         return self._acked.get(source, -1)
 
     def flush(self) -> None:
-        """Make everything journaled so far durable (and acknowledgeable) now."""
+        """Make everything journaled so far durable (and acknowledgeable) now, where the disk lets it."""
         if self.journal is not None:
-            self.journal.sync()
+            try:
+                self.journal.sync()
+            except JournalWriteError as exc:
+                self._storage_failed(exc)
 
     def summary(self) -> dict:
-        lat = np.array(self.update_latencies_s) * 1e3
-        pct = (lambda q: float(np.percentile(lat, q))) if lat.size else (lambda q: 0.0)
+
+        def pct(q: float) -> float:
+            return 1e3 * self.latency.quantile_s(q)
+
         kinds: dict[str, int] = {}
         for r in self.core.records:
             kinds[r.kind.value] = kinds.get(r.kind.value, 0) + 1
@@ -1138,6 +1365,7 @@ class Backend:
             "rejected": self.stats.rejected,
             "waiting_records": len(self._waiting),
             "recoveries": self.core.recoveries,
+            "quarantined": self.stats.quarantined,
             "reorders": self.core.reorders,
             "refinements_started": self.stats.refinements_started,
             "refinements_applied": self.stats.refinements_applied,
@@ -1148,5 +1376,5 @@ class Backend:
             "p50_update_ms": pct(50),
             "p90_update_ms": pct(90),
             "p99_update_ms": pct(99),
-            "max_update_ms": float(lat.max()) if lat.size else 0.0,
+            "max_update_ms": 1e3 * self.latency.max_s,
         }

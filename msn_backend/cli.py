@@ -56,7 +56,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
-    if args.what == "pgo":
+    if args.what != "load" and args.path is None:
+        raise ValueError(f"bench {args.what} needs a path")
+    if args.what == "load":
+        from msn_backend.bench import load
+
+        update, bar = progress_bar("front-ends")
+        with bar:
+            result = load.run(cfg, args.frontends, args.rate, args.duration_s, progress=update)
+    elif args.what == "pgo":
         from msn_backend.bench import pgo
 
         update, bar = progress_bar(Path(args.path).name)
@@ -131,10 +139,24 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def serve_config(config: str | None, run_dir: str | Path, resume: bool):
+    """The config ``serve`` runs under: a resumed session's own ``config.yaml`` unless ``--config`` says
+    otherwise (the same journal under another config can give another graph, so that is said)."""
+    from msn_backend.storage.session import CONFIG
+
+    own = Path(run_dir) / CONFIG
+    if not resume:
+        return load_config(config)
+    if config is None:
+        return load_config(own)
+    log.warning("resuming %s under %s instead of its own %s: the replay may differ", run_dir, config, own)
+    return load_config(config)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from msn_backend.service import serve
 
-    cfg = load_config(args.config)
+    cfg = serve_config(args.config, args.run_dir, args.resume)
     return serve(
         cfg,
         args.run_dir,
@@ -283,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("serve", help="run the backend as a Zenoh service (embedded router on loopback)")
-    s.add_argument("--config", help="config preset (default configs/default.yaml)")
+    s.add_argument("--config", help="config preset (default configs/default.yaml; with --resume the session's own)")
     s.add_argument("--run-dir", required=True, help="session directory")
     s.add_argument("--resume", action="store_true", help="rebuild the graph from the run directory's journal")
     s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
@@ -352,14 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks; --json prints one JSON object last")
     b.add_argument(
         "what",
-        choices=["pgo", "transport", "loops", "robust", "mapping", "tracking"],
+        choices=["pgo", "transport", "loops", "robust", "mapping", "tracking", "load"],
         help="pgo: in-process vs bare iSAM2 and batch LM; transport: the same over Zenoh; "
         "loops: the simulator's robot with false loop candidates, against accept-all, GNC and an oracle; "
         "robust: false loops added to a pose graph the Vertigo way, streamed, against batch LM/Huber/DCS/GNC; "
         "mapping: neural submaps on an RGB-D folder, held-out view synthesis; "
-        "tracking: the optical-flow tracker on an RGB-D folder, local window vs frame-to-keyframe",
+        "tracking: the optical-flow tracker on an RGB-D folder, local window vs frame-to-keyframe; "
+        "load: front-end processes at a fixed rate against one serve (acks, memory, resumability)",
     )
-    b.add_argument("path", help="pose-graph file (g2o or TORO), or a trajectory for loops")
+    b.add_argument("path", nargs="?", help="pose-graph file (g2o or TORO), or a trajectory for loops (not for load)")
+    b.add_argument("--frontends", type=int, default=8, help="load: front-end processes")
+    b.add_argument("--rate", type=float, default=200.0, help="load: messages per second of each front-end")
+    b.add_argument("--duration-s", type=float, default=120.0, help="load: seconds each front-end sends")
     b.add_argument("--format", choices=["kitti", "tum"], default="kitti", help="loops: trajectory format")
     b.add_argument("--outliers", type=float, default=0.5, help="loops: share of false loop candidates")
     b.add_argument(

@@ -56,6 +56,8 @@ class EventKind(enum.StrEnum):
     FRONTEND_ONLINE = "frontend_online"
     FRONTEND_OFFLINE = "frontend_offline"
     ROBOT_JOINED = "robot_joined"
+    STORAGE = "storage"
+    """The run directory cannot be written (new input is refused, unacknowledged) or can be again."""
 
 
 class Pose(msgspec.Struct, frozen=True):

@@ -50,6 +50,8 @@ HOLD_S = 0.005
 this long for the next keyframe, so that one iSAM2 update takes both: alone, they cost an update of their own
 that the next pose waits behind (15-36 ms on sphere2500, 10-30 times per closed-loop run)."""
 CHANNEL = 100_000
+EXIT_FATAL = 70
+"""Exit status after a fatal error (EX_SOFTWARE): the journal is intact, ``serve --resume`` carries on."""
 CHORES_LINGER_S = 0.002
 """After an update, how long input may pre-empt the chores (housekeeping, publishing what else moved): a
 front-end answers its new pose with the next one, and that should not wait behind a map-sized PoseUpdate or a
@@ -92,10 +94,23 @@ class GraphNode:
             self.backend.wait_ready()
             token = session.liveliness().declare_token(self.keys.backend_alive)
             print(f"msn-backend ready: {json.dumps(self.state())}", flush=True)
-            while not self.stop.is_set():
-                busy = self._step(inbound, queries_state, queries_graph, alive)
-                if not busy:
-                    time.sleep(POLL_S)
+            try:
+                while not self.stop.is_set():
+                    busy = self._step(inbound, queries_state, queries_graph, alive)
+                    if not busy:
+                        time.sleep(POLL_S)
+            except Exception as exc:  # noqa: BLE001 - a broken invariant: stop now, a supervisor restarts us
+                log.critical("fatal: %s: %s", type(exc).__name__, exc, exc_info=True)
+                run_dir = self.backend.session.path if self.backend.session else "RUN_DIR"
+                print(
+                    f"msn-backend fatal: {type(exc).__name__}: {exc}; the journal is kept, "
+                    f"resume with: msn-backend serve --resume --run-dir {run_dir}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                self.backend.abort()
+                token.undeclare()
+                return EXIT_FATAL
             # Finish what Zenoh has already delivered, then stop intake. Anything later is unacknowledged,
             # so its front-end keeps it in its outbox and sends it to the next backend.
             while self._step(inbound, queries_state, queries_graph, alive, samples_only=True):
@@ -208,7 +223,15 @@ class GraphNode:
             self.backend.stats.rejected += 1
             self.backend.emit(EventKind.INPUT_REJECTED, f"{key}: {exc}", robot=robot, field=exc.field)
             return
-        with contextlib.suppress(InputRejected):  # the backend has emitted the event with the reason
+        except Exception as exc:  # noqa: BLE001 - whatever one sample does, it is refused, not the service
+            log.exception("decoding a sample on %s failed", key)
+            self.backend.stats.rejected += 1
+            self.backend.emit(
+                EventKind.INPUT_REJECTED, f"{key}: internal error: {type(exc).__name__}: {exc}", robot=robot,
+                field="internal",
+            )  # fmt: skip
+            return
+        with contextlib.suppress(InputRejected, SchemaError):  # the backend has emitted the event with the reason
             self.backend.submit(msg, raw=raw)
 
     # -- outputs ------------------------------------------------------------------------------------------
@@ -349,9 +372,12 @@ class GraphNode:
             self._put(self.keys.out(robot, "submaps"), msg)
 
     def _publish_acks(self, force: bool = False) -> None:
+        # A source that re-sends what is acknowledged already (a restarted front-end, the same stream run
+        # again) lost the acks it had: it gets them again.
+        again, self.backend.duplicate_sources = self.backend.duplicate_sources, set()
         for source, robot in list(self.backend.sources.items()):
             seq = self.backend.acked(source)
-            if seq >= 0 and (force or seq > self._acked.get(source, -1)):
+            if seq >= 0 and (force or source in again or seq > self._acked.get(source, -1)):
                 self._acked[source] = seq
                 self._put(self.keys.out(robot, "ack"), Ack(source=source, seq=seq))
 

@@ -7,12 +7,16 @@ unless a config file explicitly turns them on, and endpoints come from the confi
 from __future__ import annotations
 
 import json
+import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from msn_backend.config import ZenohConfig
+
+log = logging.getLogger(__name__)
 
 INBOUND_KINDS = {
     "keyframe": ("Keyframe",),
@@ -119,6 +123,31 @@ def zenoh_config(
 def client_config(connect: list[str]) -> zenoh.Config:
     """A client session that connects to the given routers and never scouts."""
     return zenoh_config(ZenohConfig(mode="client", listen=[], connect=list(connect)))
+
+
+class BackendUnreachable(RuntimeError):
+    pass
+
+
+def open_client(connect: list[str], wait_s: float | None = None) -> zenoh.Session:
+    """A client session (:func:`client_config`); while no router answers at ``connect`` (the backend is not up
+    yet, or restarting), it retries, says so once, and gives up only after ``wait_s`` (None: never).
+
+    Once open, Zenoh reconnects by itself when the router goes away and comes back."""
+    deadline = None if wait_s is None else time.monotonic() + wait_s
+    delay, said = 0.05, False
+    while True:
+        try:
+            return zenoh.open(client_config(connect))
+        except zenoh.ZError as exc:
+            reason = str(exc).split(" at ")[0].strip()  # without the Rust source path
+            if deadline is not None and time.monotonic() >= deadline:
+                raise BackendUnreachable(f"no backend reachable at {', '.join(connect)} ({reason})") from None
+            if not said:
+                log.warning("no backend reachable at %s yet (%s); waiting for it", ", ".join(connect), reason)
+                said = True
+        time.sleep(delay)
+        delay = min(2 * delay, 1.0)
 
 
 def get_one(session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 10.0) -> bytes:

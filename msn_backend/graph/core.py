@@ -41,7 +41,16 @@ REORDER_BASELINE_UPDATES = 20
 
 
 class GraphCoreError(RuntimeError):
-    pass
+    """An update the graph cannot take; the graph is as it was before it."""
+
+
+class GraphCoreBroken(RuntimeError):
+    """The graph's state is lost (a broken invariant): the process should stop and be resumed from its journal."""
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 @dataclass
@@ -217,13 +226,18 @@ class GraphCore:
             result = self._isam.update(graph, values, slots_to_remove)
         except RuntimeError as exc:
             key = indeterminant_key(exc)
-            if key is None:
-                raise
             before = self._estimate_with(new_values)
+            saved = dict(self._records), dict(self._slot), len(self.removed), self._next_damping_id
             for r in new_records:
                 self._records[r.id] = r
             self._drop(remove)
-            recoveries = self._recover(key, before)
+            try:
+                if key is None:
+                    raise GraphCoreError(f"iSAM2 update failed: {_first_line(exc)}") from exc
+                recoveries = self._recover(key, before)
+            except GraphCoreError:
+                self._restore(saved, before)
+                raise
         else:
             for r, slot in zip(new_records, result.getNewFactorsIndices(), strict=True):
                 self._records[r.id] = r
@@ -246,15 +260,30 @@ class GraphCore:
             reeliminated=reeliminated,
         )
 
-    def iterate(self, iterations: int = 1) -> None:
+    def iterate(self, iterations: int = 1) -> list[int]:
         """Extra Gauss-Newton steps with forced relinearization (after a large correction, such as a loop
-        closing a long drift, one iSAM2 update leaves the estimate short of the optimum)."""
+        closing a long drift, one iSAM2 update leaves the estimate short of the optimum). Returns the keys an
+        indeterminant system was damped near."""
         params = gtsam.ISAM2UpdateParams()
         params.force_relinearize = True
         self._fresh = {}
+        recoveries: list[int] = []
         for _ in range(iterations):
-            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+            try:
+                self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+            except RuntimeError as exc:  # relinearized, a weakly tied key can turn singular
+                key = indeterminant_key(exc)
+                seed = self.estimate()
+                saved = dict(self._records), dict(self._slot), len(self.removed), self._next_damping_id
+                try:
+                    if key is None:
+                        raise GraphCoreError(f"iSAM2 relinearization failed: {_first_line(exc)}") from exc
+                    recoveries = self._recover(key, seed)
+                except GraphCoreError:
+                    self._restore(saved, seed)  # the steps are only a refinement: stop them
+                break
         self.version += 1
+        return recoveries
 
     def rebuild(self, values: gtsam.Values | None = None) -> None:
         """Fresh iSAM2 from the active records, linearized at ``values`` (default: the current estimate)."""
@@ -390,6 +419,17 @@ class GraphCore:
             if nxt in times:
                 pending += sorted({k for r in self._records.values() if nxt in r.keys for k in r.keys} - set(times))
         raise GraphCoreError(f"graph stays indeterminant after damping keys {damped}")
+
+    def _restore(self, saved: tuple, seed: gtsam.Values) -> None:
+        """Back to the graph before an update that failed: its records out, the removed ones in, rebuilt.
+
+        That graph was solvable, so the rebuild is too; if it is not, the core is broken and says so."""
+        self._records, self._slot, n_removed, self._next_damping_id = saved
+        del self.removed[n_removed:]
+        try:
+            self.rebuild(seed)
+        except RuntimeError as exc:
+            raise GraphCoreBroken(f"the graph before the failed update cannot be rebuilt: {exc}") from exc
 
     def _damp(self, key: int, seed: gtsam.Values, sigma: float) -> None:
         at = seed.atPose3(key) if seed.exists(key) else gtsam.Pose3()

@@ -43,6 +43,8 @@ class CommitEntry(msgspec.Struct, tag="commit"):
     """The messages since the previous commit went into one graph update, which made this version."""
 
     version: int
+    quarantined: list[int] = []
+    """Record ids the update left out: the graph could not take them even after damping."""
 
 
 class RefinementEntry(msgspec.Struct, tag="refine"):
@@ -65,13 +67,39 @@ class RefinementEntry(msgspec.Struct, tag="refine"):
     """The check's outlier threshold on residual d2."""
 
 
-Entry = MessageEntry | CommitEntry | RefinementEntry
+class RefusalEntry(msgspec.Struct, tag="refused"):
+    """An inbound message refused for good: its seq counts as handled (the ack covers it) and a re-send of the
+    same bytes is a duplicate, also after a resume. The message itself is not kept."""
+
+    source: str
+    seq: int
+    robot: str
+    message_type: str
+    digest: int
+    """crc32 of the refused bytes, to tell a re-send from another message under the same seq."""
+    field: str
+    reason: str
+    keyframe_id: int = -1
+    """A refused Keyframe's id: what later refers to it is refused too."""
+
+
+Entry = MessageEntry | CommitEntry | RefinementEntry | RefusalEntry
 _ENC = msgspec.msgpack.Encoder()
 _DEC = msgspec.msgpack.Decoder(Entry)
 
 
 class JournalError(RuntimeError):
     pass
+
+
+class JournalWriteError(JournalError):
+    """The journal could not be written (a full disk, a read-only file system). The file is cut back to its
+    last whole frame, and frames not written stay buffered for the next try: nothing after a gap, no torn frame
+    in the middle once space is back."""
+
+    def __init__(self, path: Path, exc: OSError):
+        self.errno = exc.errno
+        super().__init__(f"cannot write the journal {path}: {exc.strerror or exc}")
 
 
 @dataclass
@@ -230,6 +258,8 @@ class Journal:
             self._fd = fd
         else:
             self._fd = _fd
+        self._size = os.fstat(self._fd).st_size
+        """Bytes of whole frames in the file (where a failed write is cut back to)."""
         self._buffer = bytearray()  # frames not yet written (commit policy: one write per group commit)
         self.appended = 0
         """Entries appended by this writer."""
@@ -266,22 +296,44 @@ class Journal:
         return cls(path, fsync, min_interval_s=min_interval_s, _fd=fd), contents
 
     def append(self, entry: Entry) -> None:
+        """Append one entry (buffered until the next sync under the commit policy, written at once otherwise).
+
+        Raises :class:`JournalWriteError` where the write fails: the entry is appended all the same, in order,
+        but not durable; it stays buffered and goes out with the next successful write."""
+        self._buffer += encode_frame(entry)
         self.appended += 1
         if self.policy is FsyncPolicy.COMMIT:  # nothing is acknowledged before the next sync: buffer until then
-            self._buffer += encode_frame(entry)
             return
-        os.write(self._fd, encode_frame(entry))
+        self.flush()
         if self.policy is FsyncPolicy.ALWAYS:
-            os.fsync(self._fd)
+            self._fsync()
         self._durable = self.appended  # ALWAYS: synced; NEVER: as durable as this policy ever gets
 
     def flush(self) -> None:
-        """Hand buffered frames to the OS (they survive a killed process, not a power cut)."""
+        """Hand buffered frames to the OS (they survive a killed process, not a power cut).
+
+        Raises :class:`JournalWriteError`; the frames stay buffered and the next call tries again."""
         if self._buffer:
-            data, self._buffer = bytes(self._buffer), bytearray()
-            written = 0
+            self._write(bytes(self._buffer))
+            self._buffer = bytearray()
+
+    def _write(self, data: bytes) -> None:
+        written = 0
+        try:
             while written < len(data):
                 written += os.write(self._fd, data[written:])
+        except OSError as exc:
+            if written:  # a torn frame at the end would end every later replay there: cut it off
+                with contextlib.suppress(OSError):
+                    os.ftruncate(self._fd, self._size)
+            raise JournalWriteError(self.path, exc) from None
+        self._size += len(data)
+
+    def _fsync(self) -> None:
+        try:
+            os.fdatasync(self._fd)
+        except OSError as exc:
+            raise JournalWriteError(self.path, exc) from None
 
     @property
     def durable(self) -> int:
@@ -303,7 +355,7 @@ class Journal:
         self.flush()
         if self.durable < self.appended:
             target = self.appended
-            os.fdatasync(self._fd)
+            self._fsync()
             self._durable = target
 
     def sync_async(self) -> None:
@@ -333,8 +385,11 @@ class Journal:
         helper, self._helper = self._helper, None  # the last sync is this process's own
         if helper is not None:
             helper.shutdown()  # it exits meanwhile, so reaping it below does not wait
-        if self._fd >= 0:
-            self.sync()
+        try:
+            if self._fd >= 0:
+                self.sync()
+        except JournalWriteError as exc:  # what was acknowledged is on disk; the rest was never acknowledged
+            log.error("%s: %d entries appended after the last write are lost", exc, self.appended - self._durable)
         if helper is not None:
             helper.close()
         if self._fd >= 0:

@@ -215,8 +215,9 @@ class LiveRecording:
             self._log_bounds(keys, rows)
 
         error = float(core.error(estimate)) if records else 0.0
-        latencies = backend.update_latencies_s[self._latencies_seen :]
-        self._latencies_seen += len(latencies)
+        new = backend.latency.count - self._latencies_seen
+        latencies = list(backend.latency.recent)[-new:] if new > 0 else []
+        self._latencies_seen = backend.latency.count
         rec.log("metrics/error", rr.Scalars(error))
         rec.log("metrics/factors", rr.Scalars(float(len(records))))
         if latencies:

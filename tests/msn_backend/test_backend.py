@@ -58,8 +58,12 @@ def test_duplicates_and_rejections_lose_nothing(cfg):
     np.testing.assert_allclose(b.core.pose(b.keys.pose("r1", 1)).translation(), [1.0, 0, 0], atol=1e-6)
     rejected = [e for e in b.events if e.kind is EventKind.INPUT_REJECTED]
     assert len(rejected) == 2 and rejected[0].seq == 1
-    # seq 1 and 4 were rejected, so the ack stops below them: the front-end keeps them and may re-send.
-    assert b.acked("fe-r1") == 0
+    # seq 1 and 4 were refused for good: the ack covers them (the front-end drops them), a re-send of the same
+    # bytes is a duplicate, and another message under a refused seq is refused as a reused seq.
+    assert b.acked("fe-r1") == 4
+    assert b.submit(odo(1, 0, 7)) is SubmitStatus.DUPLICATE
+    with pytest.raises(InputRejected, match="already used by a different message"):
+        b.submit(odo(1, 0, 1))
     b.close()
 
 
@@ -283,4 +287,189 @@ def test_keyframes_with_images_anchor_submaps_in_the_graph_and_replay_the_same(c
     resumed = Backend.resume(run, workers=False)
     assert [(r.kind, r.keys) for r in resumed.snapshot().records] == records
     assert resumed.submap_anchors == {("r1", 0): 0, ("r1", 1): 3}
+    resumed.close()
+
+
+def _crash(b: Backend) -> None:
+    """What SIGKILL leaves: the journal on disk, no close()."""
+    b.flush()
+    b.journal.close()
+
+
+def test_final_refusals_are_journaled_and_acknowledged_after_resume(cfg, tmp_path):
+    cfg.refinement.enabled = False
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    with pytest.raises(InputRejected, match="unknown keyframe r1/9"):
+        b.submit(odo(3, 1, 9))
+    b.submit(kf(4, 2, x=2.0))
+    b.submit(odo(5, 1, 2))
+    b.commit()
+    _crash(b)
+    resumed = Backend.resume(run, workers=False)
+    assert resumed.acked("fe-r1") == 5  # the refused seq 3 leaves no gap
+    assert resumed.submit(odo(3, 1, 9)) is SubmitStatus.DUPLICATE
+    with pytest.raises(InputRejected, match="already used"):
+        resumed.submit(odo(3, 1, 2))
+    assert resumed.summary()["rejected"] == 2  # the replayed refusal and the reused seq
+    resumed.close()
+
+
+def test_a_refused_first_keyframe_hands_out_no_robot_label(cfg, tmp_path):
+    """Live and on replay, the same robots get the same labels, whatever was refused in between."""
+    cfg.refinement.enabled = False
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    b.submit(kf(0, 0))
+    bad = msgspec.structs.replace(kf(0, 0, robot="r2"), descriptor=schema.Array.from_numpy(np.zeros((2, 3))))
+    with pytest.raises(InputRejected, match="descriptor"):
+        b.submit(bad)
+    b.submit(kf(0, 0, robot="r3"))
+    b.commit()
+    assert b.keys.robots == ["r1", "r3"]
+    live = b.keys.pose("r3", 0)
+    _crash(b)
+    resumed = Backend.resume(run, workers=False)
+    assert resumed.keys.robots == ["r1", "r3"] and resumed.keys.pose("r3", 0) == live
+    assert resumed.core.keys() == sorted([resumed.keys.pose("r1", 0), live])
+    resumed.close()
+
+
+def test_a_robot_keyframes_and_odometry_come_from_one_source(cfg):
+    """Two front-ends streaming as one robot: the second one's keyframes and odometry are refused with the owner's
+    name, what refers to its refused keyframes is refused too, and other sources may still send loops."""
+    b = Backend.create(cfg, None, workers=False)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    other = dict(source="other")
+    with pytest.raises(InputRejected, match="r1's keyframes come from source fe-r1, not other"):
+        b.submit(msgspec.structs.replace(kf(0, 2, x=2.0), **other))
+    with pytest.raises(InputRejected, match="odometry of robot r1 comes from source fe-r1"):
+        b.submit(msgspec.structs.replace(odo(1, 0, 1), **other))
+    with pytest.raises(InputRejected, match=r"keyframe r1/2 was refused \(as other#0\)"):
+        b.submit(msgspec.structs.replace(odo(2, 1, 2, kind=RelativeKind.LOOP), **other))
+    loop = msgspec.structs.replace(odo(3, 1, 0, kind=RelativeKind.LOOP), source="loop-detector")
+    assert b.submit(loop) is SubmitStatus.ACCEPTED
+    b.commit()
+    assert b.acked("other") == 2
+    assert b.acked("loop-detector") == -1  # its seqs 0-2 were never sent
+    b.close()
+
+
+def test_a_loop_to_another_sources_keyframe_that_has_not_come_waits_unacknowledged(cfg):
+    b = Backend.create(cfg, None, workers=False)
+    b.submit(kf(0, 0))
+    loop = odo(1, 0, 0, robot="r1", kind=RelativeKind.LOOP, from_robot="r2")
+    with pytest.raises(InputRejected, match="not acknowledged until it comes") as refused:
+        b.submit(loop)
+    assert not refused.value.final and b.acked("fe-r1") == 0
+    b.submit(kf(0, 0, robot="r2", x=3.0))
+    assert b.submit(loop) is SubmitStatus.ACCEPTED  # the re-send, once it has come
+    b.close()
+
+
+def test_a_record_the_graph_cannot_take_is_quarantined_live_and_on_replay(cfg, tmp_path, monkeypatch):
+    """The update of a batch fails even after damping: its other records go in one at a time, the one that fails
+    alone is left out with a reason naming its message, and the journal replays to the same graph without
+    trying it again."""
+    from msn_backend.graph.core import GraphCore, GraphCoreError
+
+    cfg.refinement.enabled = False
+    cfg.loops.trust_frontend_loops = True  # a loop message is a record at once
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    b.commit()
+    real_update = GraphCore.update
+
+    def update(self, new_records=(), new_values=None, remove=()):
+        new_records = list(new_records)
+        if any(r.origin.seq == 8 for r in new_records):
+            raise GraphCoreError("graph stays indeterminant after damping keys [...]")
+        return real_update(self, new_records, new_values, remove)
+
+    monkeypatch.setattr(GraphCore, "update", update)
+    loop = RelativeKind.LOOP
+    for m in [
+        kf(3, 2, x=2.0),
+        odo(4, 1, 2),
+        odo(5, 0, 2, kind=loop),
+        kf(6, 3, x=3.0),
+        odo(7, 2, 3),
+        odo(8, 1, 3, kind=loop),
+    ]:
+        b.submit(m)
+    assert b.commit() is not None
+    quarantined = [e for e in b.events if e.details.get("field") == "quarantine"]
+    assert [e.seq for e in quarantined] == [8] and "quarantined" in quarantined[0].message
+    assert b.summary()["quarantined"] == 1
+    origins = {r.origin.seq for r in b.core.records}
+    assert {2, 4, 5, 7} <= origins and 8 not in origins
+    b.flush()
+    assert b.core.has_key(b.keys.pose("r1", 3)) and b.acked("fe-r1") == 8
+    b.submit(kf(9, 4, x=4.0))
+    b.submit(odo(10, 3, 4))
+    b.commit()  # the graph goes on
+    live = {r.id for r in b.core.records}
+    poses = pose_rows(b.core.estimate())[1]
+    _crash(b)
+    monkeypatch.setattr(GraphCore, "update", real_update)  # replay must not need the failure to happen again
+    resumed = Backend.resume(run, workers=False)
+    assert {r.id for r in resumed.core.records} == live
+    np.testing.assert_allclose(pose_rows(resumed.core.estimate())[1], poses, atol=1e-9)
+    assert resumed.summary()["quarantined"] == 1
+    resumed.close()
+
+
+def test_a_full_disk_refuses_new_input_unacknowledged_and_loses_nothing(cfg, tmp_path):
+    """The journal's file hits a size limit (RLIMIT_FSIZE: writes fail with EFBIG, as with ENOSPC on a full
+    disk): a frame cut short is cut off, new input is refused without an ack and with a reason, what was
+    accepted stays buffered in order, and once writes succeed again everything is there, also after a resume."""
+    import resource
+    import signal
+
+    from msn_backend.storage.journal import read_journal
+
+    cfg.refinement.enabled = False
+    run = tmp_path / "run"
+    b = Backend.create(cfg, run)
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    b.commit()
+    b.flush()
+    assert b.acked("fe-r1") == 2
+    journal = run / "journal.msnj"
+    assert journal.exists()
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    try:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (journal.stat().st_size + 40, hard))  # mid-frame
+        b.submit(kf(3, 2, x=2.0))  # buffered: the write comes with the group commit
+        b.submit(odo(4, 1, 2))
+        b.commit()
+        b.flush()
+        assert b.storage_error is not None
+        with pytest.raises(InputRejected, match="storage: cannot write the journal") as refused:
+            b.submit(kf(5, 3, x=3.0))
+        assert not refused.value.final
+        assert b.acked("fe-r1") == 2
+        assert [e.kind for e in b.events].count(EventKind.STORAGE) == 1
+        intact = read_journal(journal)
+        assert intact.torn is None and len(intact.entries) == 4  # 3 messages and a commit: no torn frame
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old_handler)
+    assert b.submit(kf(5, 3, x=3.0)) is SubmitStatus.ACCEPTED  # space is back: the re-send goes in
+    b.submit(odo(6, 2, 3))
+    b.commit()
+    b.flush()
+    assert b.storage_error is None and b.acked("fe-r1") == 6
+    live = pose_rows(b.core.estimate())[1]
+    _crash(b)
+    resumed = Backend.resume(run, workers=False)
+    np.testing.assert_allclose(pose_rows(resumed.core.estimate())[1], live, atol=1e-9)
+    assert resumed.acked("fe-r1") == 6
     resumed.close()

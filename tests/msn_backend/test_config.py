@@ -73,3 +73,18 @@ def test_zenoh_defaults_are_loopback_without_scouting():
 @pytest.mark.parametrize("preset", sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml")))
 def test_every_preset_loads(preset):
     load_config(preset)
+
+
+def test_serve_resume_runs_under_the_sessions_own_config(tmp_path):
+    """``serve --resume`` without ``--config`` replays under the config the session was made with."""
+    from msn_backend.backend import Backend
+    from msn_backend.cli import serve_config
+    from msn_backend.config import load_config
+
+    cfg = load_config()
+    cfg.loops.mahalanobis_p = 0.5  # anything but the default
+    cfg.refinement.enabled = False
+    Backend.create(cfg, tmp_path / "run", workers=False).close()
+    resumed = serve_config(None, tmp_path / "run", resume=True)
+    assert resumed.loops.mahalanobis_p == 0.5 and not resumed.refinement.enabled
+    assert serve_config(None, tmp_path / "run", resume=False).loops.mahalanobis_p == load_config().loops.mahalanobis_p

@@ -228,3 +228,32 @@ def test_reseed_takes_records_out_and_puts_records_in(cfg):
     assert core.error() == pytest.approx(graph_from_records(recs + [true]).error(expected), abs=1e-9)
     with pytest.raises(Exception, match="does not have"):
         core.reseed(seed, add=[between_record(102, FactorKind.LOOP, 5, 77, msg_from_pose3(gtsam.Pose3()), COV)])
+
+
+def test_an_update_that_stays_indeterminant_leaves_the_graph_as_it_was(cfg, monkeypatch):
+    """Recovery given up (no damping allowed here): the update raises GraphCoreError, and the graph has its old
+    records, estimate and keys, and takes the next update."""
+    from msn_backend.graph import core as core_module
+    from msn_backend.graph.core import GraphCoreError
+
+    core = GraphCore(cfg.graph)
+    recs, values = chain_records(4)
+    core.update(recs[:3], {k: values[k] for k in range(3)})
+    before = poses_of(core.estimate())
+    ids = [r.id for r in core.records]
+    monkeypatch.setattr(core_module, "MAX_RECOVERIES_PER_UPDATE", 0)
+    floating = between_record(9, FactorKind.LOOP, 10, 11, msg_from_pose3(gtsam.Pose3()), COV)
+    with pytest.raises(GraphCoreError):
+        core.update([floating], {10: gtsam.Pose3(), 11: gtsam.Pose3()})
+    assert [r.id for r in core.records] == ids and core.keys() == [0, 1, 2]
+    assert not core.has_key(10) and not core.removed
+    np.testing.assert_allclose(poses_of(core.estimate()), before, atol=1e-9)
+    core.update([recs[3]], {3: values[3]})
+    np.testing.assert_allclose(poses_of(core.estimate()), poses_of(_values(values)), atol=1e-6)
+
+
+def _values(values: dict) -> gtsam.Values:
+    out = gtsam.Values()
+    for k, T in values.items():
+        out.insert(k, T)
+    return out

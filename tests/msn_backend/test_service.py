@@ -450,3 +450,72 @@ def test_two_routers_with_a_client_on_each(backend_process):
         router2.close()
     state = query_json(backend.endpoint)
     assert state["poses"] == 4
+
+
+def frontend_graph(path, endpoint, *extra) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "frontends.cli", "graph", str(path), "--connect", endpoint, *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_frontends_wait_for_the_backend_are_acked_again_and_told_why_they_are_refused(backend_process, tmp_path):
+    """A front-end started before the backend waits for it; the same stream run again (same source) is acked
+    again; a second front-end streaming as the same robot is refused with the owner's name and exits non-zero."""
+    from msn_backend.launch import free_port
+
+    port = free_port()
+    grid = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
+    early = frontend_graph(grid, f"tcp/127.0.0.1:{port}")
+    try:
+        time.sleep(1.0)
+        assert early.poll() is None, early.communicate()  # still waiting, not dead
+        backend = backend_process(port=port)
+        out, err = early.communicate(timeout=120)
+        assert early.returncode == 0, err
+        assert json.loads(out.splitlines()[-1])["all_acked"] and "waiting for it" in err
+    finally:
+        if early.poll() is None:
+            early.kill()
+            early.wait()
+    again = frontend_graph(grid, backend.endpoint)
+    out, err = again.communicate(timeout=120)
+    assert again.returncode == 0 and json.loads(out.splitlines()[-1])["all_acked"], err
+    other = frontend_graph(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"), backend.endpoint, "--source", "b")
+    out, err = other.communicate(timeout=120)
+    assert other.returncode == 1
+    assert json.loads(out.splitlines()[-1])["refused"] > 0
+    assert "robot's keyframes come from source graph-robot, not b" in err
+    state = query_json(backend.endpoint)
+    assert state["poses"] == len(read_pose_graph(grid).pose_ids)  # nothing of the second stream landed
+
+
+def test_a_fatal_error_stops_serve_at_once_with_its_journal_intact(cfg, tmp_path, monkeypatch):
+    """A broken invariant (here: a commit that raises) is no input's fault: serve exits non-zero within seconds,
+    so a supervisor restarts it, and the journal has what came before."""
+    from msn_backend.backend import Backend
+    from msn_backend.launch import free_port
+    from msn_backend.service import EXIT_FATAL, GraphNode
+    from msn_backend.storage.journal import MessageEntry, read_journal
+
+    cfg.refinement.enabled = False
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(zenoh_config(cfg.zenoh, listen=[endpoint]))
+    backend = Backend.create(cfg, tmp_path / "run")
+
+    def broken(*_a, **_kw):
+        raise RuntimeError("a broken invariant")
+
+    monkeypatch.setattr(backend, "commit", broken)
+    node = GraphNode(cfg, backend, session)
+    result: list[int] = []
+    runner = threading.Thread(target=lambda: result.append(node.run()), daemon=True)
+    runner.start()
+    with BackendClient([endpoint], robot="r1", source="fe") as c:
+        assert c.wait_backend(20)
+        c.send(c.stamp(Keyframe, id=0, T_world_cam=Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])))
+        runner.join(timeout=20)
+    assert not runner.is_alive() and result == [EXIT_FATAL]
+    entries = read_journal(tmp_path / "run" / "journal.msnj").entries
+    assert [type(e) for e in entries] == [MessageEntry]
+    resumed = Backend.resume(tmp_path / "run", workers=False)
+    assert resumed.summary()["poses"] == 1
+    resumed.close()
