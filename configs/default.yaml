@@ -19,8 +19,9 @@ graph:
   prior_sigma_rot: 1.0e-06
   # Sigma (m) of the prior that fixes the first pose of the first robot.
   prior_sigma_trans: 1.0e-06
-  # Sigma (rad, m) of the weak prior fixing a later robot's first pose until loops join it to the map.
-  other_robot_prior_sigma: 1.0
+  # Sigma (rad, m) of the prior fixing a later robot's first pose until loops join it to the map (removed
+  # then). Loose, it makes iSAM2's Cholesky fail: at 1.0, 8 robots of 800 poses had 44 indeterminant systems.
+  other_robot_prior_sigma: 0.001
   # Robust kernel on loop-closure factors.
   loop_kernel: huber
   # Kernel parameter (Huber/Cauchy k, DCS phi), whitened units; it bounds the norm of the whole 6-DoF error, so 4.1 = sqrt(chi2_6 at 0.99) leaves ~99% of calibrated true loops at full weight.

@@ -59,6 +59,7 @@ class BackendClient:
         self._lock = threading.Lock()
         self._outbox: OrderedDict[int, tuple[str, bytes, str, float]] = OrderedDict()
         self._acked = first_seq - 1
+        self._last_ack_at = -float("inf")
         self._acked_cv = threading.Condition(self._lock)
         self.backend_online = threading.Event()
         self.resends = 0
@@ -119,8 +120,13 @@ class BackendClient:
             now = time.monotonic()
             for seq, (k, d, e, _) in pending:
                 self._outbox[seq] = (k, d, e, now)
-        for _, entry in pending:
-            self._publish(entry)
+        try:
+            for _, entry in pending:
+                self._publish(entry)
+        except zenoh.ZError:
+            if self._stop.is_set():  # closing: what is left stays unacknowledged, as it would have anyway
+                return 0
+            raise
         self.resends += len(pending)
         return len(pending)
 
@@ -157,6 +163,7 @@ class BackendClient:
         with self._acked_cv:
             if ack.seq > self._acked:
                 self._acked = ack.seq
+                self._last_ack_at = time.monotonic()
                 for seq in [s for s in self._outbox if s <= ack.seq]:
                     del self._outbox[seq]
                 self._acked_cv.notify_all()
@@ -191,13 +198,18 @@ class BackendClient:
             self.backend_online.clear()
 
     def _resend_loop(self) -> None:
+        """Send the outbox again when acks have stalled for ``resend_after_s`` with messages waiting: something
+        was lost (a message that never arrived holds the ack point). While acks advance, the backend is only
+        behind, and sending everything again would put the whole outbox on top of its backlog."""
         while not self._stop.wait(min(1.0, self.resend_after_s)):
             if not self.backend_online.is_set():
                 continue
             now = time.monotonic()
             with self._lock:
-                stale = any(now - t > self.resend_after_s for (_, _, _, t) in self._outbox.values())
-            if stale:
+                oldest = next(iter(self._outbox.values()), None)
+                stale = oldest is not None and now - oldest[3] > self.resend_after_s
+                stalled = now - self._last_ack_at > self.resend_after_s
+            if stale and stalled:
                 self.resend()
 
     # -- lifecycle ----------------------------------------------------------------------------------------

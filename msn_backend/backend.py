@@ -79,11 +79,16 @@ WORKER_CHECK_INTERVAL_S = 0.01
 cost a fast stream more than its updates)."""
 
 
+UNKNOWN_KEYFRAME_WAIT_S = 30.0
+"""How long a message that refers to a keyframe the graph lacks is refused unacknowledged (re-sent by its
+front-end) before it is refused for good."""
+
+
 class InputRejected(ValueError):
     """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...).
 
     ``final``: refused for good (journaled, covered by the ack, a re-send is a duplicate). A refusal that later
-    input can lift (a loop to another source's keyframe that has not arrived yet) is not final: the message
+    input can lift (a reference to a keyframe that has not arrived yet, a full disk) is not final: the message
     stays unacknowledged and its front-end sends it again.
     """
 
@@ -203,6 +208,7 @@ class Backend:
         self.owners: dict[str, str] = {}
         """Robot -> the source that sent its first keyframe: only it may send the robot's keyframes and odometry."""
         self._refused_keyframes: dict[tuple[str, int], str] = {}  # (robot, id) -> why (what refers to it is refused)
+        self._waiting_for_keyframe: dict[tuple[str, int], float] = {}  # (source, seq) -> first refused (monotonic)
         self.duplicate_sources: set[str] = set()
         """Sources that re-sent something already acknowledged since the service last looked (it acks them again)."""
         self.storage_error: str | None = None
@@ -289,10 +295,13 @@ class Backend:
                 elif isinstance(entry, RefusalEntry):
                     self.stats.rejected += 1
                     self._apply_refusal(entry)
-            self.commit()
         finally:
             self._replaying = False
         self._journal_entries = len(contents.entries)
+        # What the journal's tail left uncommitted goes in now, journaled like any commit: it decides loops, and
+        # a verdict journaled after it refers to them as it left them (unjournaled, the next replay reached that
+        # verdict with the loops still waiting, and it put them in twice).
+        self.commit(housekeeping=False)
         self._snapshot_updates = self.stats.updates
         self._acked = dict(self.seqs.contiguous)  # replayed entries are on disk: acknowledge them at once
         self.emit(
@@ -424,6 +433,8 @@ class Backend:
         self, msg: schema.InboundMessage, digest: int, records: list[FactorRecord], keyframe: KeyframeState | None
     ) -> None:
         """The state a journaled message changes. Nothing here may refuse it (see :meth:`submit`)."""
+        if self._waiting_for_keyframe:
+            self._waiting_for_keyframe.pop((msg.source, msg.seq), None)
         self.seqs.add(msg.source, msg.seq)
         self._remember(msg.source, msg.seq, digest)
         self.sources.setdefault(msg.source, msg.robot)
@@ -673,13 +684,21 @@ class Backend:
         refused = self._refused_keyframes.get((robot, kf_id))
         if refused is not None:
             raise InputRejected(msg, field, f"keyframe {robot}/{kf_id} was refused (as {refused})")
-        # Its owner sends in order: what it has not sent yet it never will. Another source's keyframe may come.
-        final = self.owners.get(robot) == getattr(msg, "source", None)
-        reason = f"unknown keyframe {robot}/{kf_id} (send its Keyframe first)"
-        raise InputRejected(msg, field, reason if final else reason + "; not acknowledged until it comes", final=final)
+        # It may still come: from another source, or re-sent by its own after a loss (under load a front-end's
+        # messages can arrive out of order; refused for good, an odometry edge would cut its robot's chain in
+        # two). So the message stays unacknowledged and is sent again, and is refused for good only once it has
+        # waited UNKNOWN_KEYFRAME_WAIT_S.
+        where = (getattr(msg, "source", ""), getattr(msg, "seq", -1))
+        first = self._waiting_for_keyframe.setdefault(where, time.monotonic())
+        final = time.monotonic() - first >= UNKNOWN_KEYFRAME_WAIT_S
+        if final:
+            del self._waiting_for_keyframe[where]
+        wait = f" (no Keyframe within {UNKNOWN_KEYFRAME_WAIT_S:g} s)" if final else "; not acknowledged until it comes"
+        reason = f"unknown keyframe {robot}/{kf_id}{wait}"
+        raise InputRejected(msg, field, reason, final=final)
 
     def _records_for(self, msg: schema.InboundMessage) -> tuple[list[FactorRecord], KeyframeState | None]:
-        """Records a message adds; raises InputRejected without touching any state."""
+        """Records a message adds; raises InputRejected without touching the graph's state."""
         g = self.cfg.graph
         if isinstance(msg, Keyframe):
             existing = self.keyframes.get((msg.robot, msg.id))
@@ -709,8 +728,8 @@ class Backend:
                 raise InputRejected(msg, "features", str(exc)) from None
             records = []
             if msg.robot not in self._robots_with_prior:
-                # The first keyframe of each robot fixes its gauge: tightly for the first robot, weakly for
-                # later ones so that inter-robot loop closures can still move them.
+                # The first keyframe of each robot fixes its gauge. A later robot's prior goes once a loop
+                # joins it to the first robot's map (_join_robots); until then it only keeps its graph solvable.
                 first = not self._robots_with_prior
                 cov = (
                     isotropic(g.prior_sigma_rot, g.prior_sigma_trans)

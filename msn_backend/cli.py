@@ -155,12 +155,14 @@ def serve_config(config: str | None, run_dir: str | Path, resume: bool):
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from msn_backend.service import serve
+    from msn_backend.storage.session import JOURNAL
 
-    cfg = serve_config(args.config, args.run_dir, args.resume)
+    resume = args.resume or (args.create_or_resume and (Path(args.run_dir) / JOURNAL).exists())
+    cfg = serve_config(args.config, args.run_dir, resume)
     return serve(
         cfg,
         args.run_dir,
-        resume=args.resume,
+        resume=resume,
         listen=args.listen or None,
         zenoh_file=args.zenoh_config,
         mapping=not args.no_mapping,
@@ -308,6 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="config preset (default configs/default.yaml; with --resume the session's own)")
     s.add_argument("--run-dir", required=True, help="session directory")
     s.add_argument("--resume", action="store_true", help="rebuild the graph from the run directory's journal")
+    s.add_argument(
+        "--create-or-resume",
+        action="store_true",
+        help="resume the run directory if it has a journal, else start it (a supervisor: deploy/msn-backend.service)",
+    )
     s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
     s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
     s.add_argument("--no-mapping", action="store_true", help="do not start the mapping node (pose graph only)")

@@ -65,8 +65,10 @@ class GraphConfig:
     prior_sigma_rot: float = doc(1e-6, "Sigma (rad) of the prior that fixes the first pose of the first robot.")
     prior_sigma_trans: float = doc(1e-6, "Sigma (m) of the prior that fixes the first pose of the first robot.")
     other_robot_prior_sigma: float = doc(
-        1.0,
-        "Sigma (rad, m) of the weak prior fixing a later robot's first pose until loops join it to the map.",
+        1e-3,
+        "Sigma (rad, m) of the prior fixing a later robot's first pose until loops join it to the map (it is"
+        " removed then). Loose, it makes iSAM2's Cholesky fail: at 1.0, 8 robots of 800 poses had 44"
+        " indeterminant systems, at 1e-2 and below none.",
     )
     loop_kernel: RobustKernelKind = doc(RobustKernelKind.HUBER, "Robust kernel on loop-closure factors.")
     loop_kernel_param: float = doc(

@@ -79,11 +79,12 @@ class BackendProcess:
         self._out.close()
         return rc
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 30.0) -> None:
+        """SIGTERM (serve finishes: final refinement, session files), SIGKILL after ``timeout`` seconds."""
         if self.proc is not None and self.proc.poll() is None:
             self.signal(signal.SIGTERM)
             try:
-                self.proc.wait(timeout=30)
+                self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 self.signal(signal.SIGKILL)
                 self.proc.wait(timeout=10)

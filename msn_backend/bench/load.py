@@ -1,11 +1,11 @@
 """``msn-backend bench load``: many front-end processes at a fixed rate against one real ``serve``.
 
-Each front-end is a process of its own (``python -m msn_backend.bench.load --frontend ...``) that drives a planar
-robot: a keyframe and its odometry per step, a true loop now and then, at ``rate`` messages per second for
-``duration_s``. It reports what it sent, what was acknowledged and how long each ack took. The benchmark samples
-the backend's memory meanwhile, copies its journal half-way (a kill at that point), and at the end reads the
-journal back: every acknowledged seq must be in it once, and both sessions (the copy and the whole run) must
-resume.
+Each front-end is a process of its own (``python -m msn_backend.bench.load --frontend ...``) that drives a robot
+round a circle (:func:`robot_steps`): a keyframe and its odometry per step, true loops now and then, at ``rate``
+messages per second for ``duration_s``. It reports what it sent, what was acknowledged and how long each ack
+took. The benchmark samples the backend's memory meanwhile, copies its journal half-way (a kill at that point),
+and at the end reads the journal back: every acknowledged seq must be in it once, and both sessions (the copy
+and the whole run) must resume.
 """
 
 from __future__ import annotations
@@ -29,10 +29,12 @@ from msn_backend.config import Config, dump_config
 from msn_backend.launch import BackendProcess, free_port
 
 STEP_M = 1.0
-LOOP_EVERY = 25
-"""Keyframes between two loops of a front-end (to one 10-20 keyframes back)."""
-MSGS_PER_STEP = 2 + 1 / LOOP_EVERY
+LAP_M = 100.0
+LOOP_EVERY = 10
+"""Keyframes between two groups of loops of a front-end."""
 ODO_SIGMA = (0.01, 0.05)  # rad, m
+STOP_TIMEOUT_S = 600.0
+"""How long serve may take to stop (its final refinement of the whole map) before it is killed."""
 COV = np.diag([ODO_SIGMA[0] ** 2] * 3 + [ODO_SIGMA[1] ** 2] * 3)
 
 
@@ -46,12 +48,49 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def frontend(endpoint: str, robot: str, rate: float, duration_s: float, seed: int) -> dict:
-    """One front-end's run (in its own process): send, wait for the last ack, report."""
-    from frontends.client import BackendClient
+def robot_steps(seed: int, stamp: Callable[..., object]):
+    """A robot driving laps of a circle (LAP_M around), one keyframe per STEP_M: per step a keyframe, its
+    odometry (with noise), and every LOOP_EVERY steps from the second lap on a group of three loops to the same
+    places one lap before, as a place recognizer finds them: a robot in a building. (A random walk that never
+    comes back is the hard case of another benchmark: its lever arms grow until iSAM2's Cholesky fails, in
+    plain GTSAM at 1800 poses of 1 m steps.) Yields each step's messages, made by ``stamp(cls, **fields)``."""
     from msn_backend.schema import Keyframe, Pose, RelativeKind, RelativePose
 
     rng = np.random.default_rng(seed)
+    lap = round(LAP_M / STEP_M)
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(2 * math.pi / lap), np.array([STEP_M, 0.0, 0.0]))
+    start = gtsam.Pose3(gtsam.Rot3.Yaw(rng.uniform(-math.pi, math.pi)), np.array([*rng.uniform(-50, 50, 2), 0.0]))
+    cov = COV.ravel().tolist()
+
+    def truth(i: int) -> gtsam.Pose3:
+        return start.compose(gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(step) * i))
+
+    def pose(T: gtsam.Pose3) -> Pose:
+        q = T.rotation().toQuaternion()
+        return Pose(t=T.translation().tolist(), q=[q.x(), q.y(), q.z(), q.w()])
+
+    def measured(a: int, b: int) -> Pose:
+        xi = np.concatenate([rng.normal(0, ODO_SIGMA[0], 3), rng.normal(0, ODO_SIGMA[1], 3)])
+        return pose(truth(a).between(truth(b)).compose(gtsam.Pose3.Expmap(xi)))
+
+    i = 0
+    while True:
+        msgs = [stamp(Keyframe, id=i, stamp_ns=int(i * 1e8), T_world_cam=pose(truth(i)))]
+        if i > 0:
+            msgs.append(stamp(RelativePose, kind=RelativeKind.ODOMETRY, from_id=i - 1, to_id=i, stamp_ns=int(i * 1e8),
+                              T_from_to=measured(i - 1, i), covariance=cov))  # fmt: skip
+        if i >= lap + 2 and i % LOOP_EVERY == 0:
+            for a in (i, i - 1, i - 2):
+                msgs.append(stamp(RelativePose, kind=RelativeKind.LOOP, from_id=a, to_id=a - lap,
+                                  stamp_ns=int(i * 1e8), T_from_to=measured(a, a - lap), covariance=cov))  # fmt: skip
+        yield msgs
+        i += 1
+
+
+def frontend(endpoint: str, robot: str, rate: float, duration_s: float, seed: int) -> dict:
+    """One front-end's run (in its own process): send, wait for the last ack, report."""
+    from frontends.client import BackendClient
+
     sent_at: dict[int, float] = {}
     latencies: list[float] = []
     seen = [-1]
@@ -64,59 +103,31 @@ def frontend(endpoint: str, robot: str, rate: float, duration_s: float, seed: in
                 latencies.append(now - t)
         seen[0] = max(seen[0], seq)
 
-    def pose_msg(T: gtsam.Pose3) -> Pose:
-        q = T.rotation().toQuaternion()
-        return Pose(t=T.translation().tolist(), q=[q.x(), q.y(), q.z(), q.w()])
-
-    def noisy(T: gtsam.Pose3) -> gtsam.Pose3:
-        xi = np.concatenate([rng.normal(0, ODO_SIGMA[0], 3), rng.normal(0, ODO_SIGMA[1], 3)])
-        return T.compose(gtsam.Pose3.Expmap(xi))
-
-    cov = COV.ravel().tolist()
-    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(rng.uniform(-math.pi, math.pi)), np.array([*rng.uniform(-50, 50, 2), 0]))]
     max_backlog = 0
     source = f"load-{robot}"
     with BackendClient([endpoint], robot=robot, source=source, on_ack=on_ack, connect_wait_s=60) as client:
         if not client.wait_backend(60):
             raise RuntimeError(f"{source}: no backend at {endpoint}")
-
-        def send(msg) -> None:
-            sent_at[msg.seq] = time.monotonic()
-            client.send(msg)
-
         t0 = time.monotonic()
-        n, i = 0, 0
+        n = keyframes = 0
+        steps = robot_steps(seed, client.stamp)
         while time.monotonic() - t0 < duration_s:
-            stamp = int(i * 1e8)
-            T = truth[-1]
-            send(client.stamp(Keyframe, id=i, stamp_ns=stamp, T_world_cam=pose_msg(T)))
-            n += 1
-            if i > 0:
-                rel = truth[-2].between(truth[-1])
-                odo = client.stamp(RelativePose, kind=RelativeKind.ODOMETRY, from_id=i - 1, to_id=i, stamp_ns=stamp,
-                                   T_from_to=pose_msg(noisy(rel)), covariance=cov)  # fmt: skip
-                send(odo)
-                n += 1
-            if i > 20 and i % LOOP_EVERY == 0:
-                j = i - int(rng.integers(10, 21))
-                rel = truth[-1].between(truth[j])
-                loop = client.stamp(RelativePose, kind=RelativeKind.LOOP, from_id=i, to_id=j, stamp_ns=stamp,
-                                    T_from_to=pose_msg(noisy(rel)), covariance=cov)  # fmt: skip
-                send(loop)
-                n += 1
-            turn = gtsam.Rot3.Yaw(rng.normal(0, 0.1))
-            truth.append(truth[-1].compose(gtsam.Pose3(turn, np.array([STEP_M, 0.0, 0.0]))))
-            i += 1
+            msgs = next(steps)  # stamped now: every seq it hands out is sent
+            for m in msgs:
+                sent_at[m.seq] = time.monotonic()
+                client.send(m)
+            n += len(msgs)
+            keyframes += 1
             max_backlog = max(max_backlog, client.pending)
             time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
         send_s = time.monotonic() - t0
-        all_acked = client.wait_acked(timeout=300)
+        all_acked = client.wait_acked(timeout=600)
         lat = np.array(latencies) * 1e3
         return {
             "robot": robot,
             "source": source,
             "sent": n,
-            "keyframes": i,
+            "keyframes": keyframes,
             "acked": client.acked + 1,
             "all_acked": all_acked,
             "refused": len(client.refused),
@@ -182,9 +193,10 @@ def run(
                 rss.append(_rss_mb(backend.proc.pid))
 
         sampler = threading.Thread(target=sample, daemon=True)
+        procs: list[subprocess.Popen] = []
         try:
             sampler.start()
-            procs = [
+            procs += [
                 subprocess.Popen(
                     [
                         sys.executable,
@@ -222,7 +234,13 @@ def run(
             rss_end = _rss_mb(backend.proc.pid)
         finally:
             stop.set()
-            backend.stop()
+            for p in procs:
+                if p.poll() is None:  # a failure above: none of them outlives the benchmark
+                    p.kill()
+                    p.wait()
+            stopping = time.monotonic()
+            backend.stop(timeout=STOP_TIMEOUT_S)
+            stop_s = time.monotonic() - stopping
         serve_rc = backend.proc.returncode
         seqs, duplicated = journal_census(run_dir / "journal.msnj")
         lost = sum(len(set(range(r["acked"])) - seqs.get(r["source"], set())) for r in reports if "failed" not in r)
@@ -252,6 +270,7 @@ def run(
             "rss_mb_end": rss_end,
             "alive_at_end": alive,
             "serve_exit_code": serve_rc,
+            "stop_s": stop_s,
             "kept_up": bool(ok) and len(ok) == len(reports) and all(r["all_acked"] for r in ok) and p99 < 1000.0,
             "achieved_msgs_per_s": sent / max(r["send_s"] for r in ok) if ok else 0.0,
             "resumed_poses": resumed["poses"],

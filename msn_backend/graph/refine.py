@@ -223,12 +223,24 @@ PARENT_CHECK_S = 1.0
 _ENC = msgspec.msgpack.Encoder()
 
 
+def _die_with_parent() -> None:
+    """Have the kernel kill this process with its parent (Linux): the loop below looks only between two solves,
+    and one solve of a large graph ran for minutes after its graph node was killed."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
     # The graph node owns this process: a Ctrl-C or SIGTERM for the process group is the parent's to handle
     # (it finishes with a final refinement here). A parent killed outright (SIGKILL) cannot say so, and the
     # queue's pipe stays open (this process holds its write end too), so the loop watches the parent itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_parent()
     parent = mp.parent_process()
     replies.put(_READY)
     while True:

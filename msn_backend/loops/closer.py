@@ -390,8 +390,9 @@ class LoopCloser:
     def reinstate(self, lp: Loop, reason: str) -> None:
         """Into the graph: a refused loop the check finds consistent, a held or a pooled one it confirms."""
         lp.numbers["reinstatements"] = lp.numbers.get("reinstatements", 0.0) + 1
-        if lp.status is LoopStatus.PENDING:
+        if lp.status is LoopStatus.PENDING:  # out of wherever it waits, or it would be decided again
             self._pool = [x for x in self._pool if x.loop_id != lp.loop_id]
+            self._waiting = [x for x in self._waiting if x.loop_id != lp.loop_id]
             self._votes.pop(lp.loop_id, None)
         self._accept(lp, LoopLayer.CONSISTENCY, reason)
 

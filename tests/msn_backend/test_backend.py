@@ -7,6 +7,7 @@ from evo.tools import file_interface
 
 from factors.builders import pose_rows
 from factors.records import FactorKind
+from msn_backend import backend as backend_module
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected, SubmitStatus
 from msn_backend.bench.pgo import encoded_stream, feed
@@ -43,7 +44,8 @@ def odo(seq, a, b, robot="r1", kind=RelativeKind.ODOMETRY, **kw):
     )
 
 
-def test_duplicates_and_rejections_lose_nothing(cfg):
+def test_duplicates_and_rejections_lose_nothing(cfg, monkeypatch):
+    monkeypatch.setattr(backend_module, "UNKNOWN_KEYFRAME_WAIT_S", 0.0)  # an unknown keyframe: refused for good
     b = Backend.create(cfg, None, workers=False)
     assert b.submit(kf(0, 0)) is SubmitStatus.ACCEPTED
     assert b.submit(kf(0, 0)) is SubmitStatus.DUPLICATE
@@ -296,7 +298,8 @@ def _crash(b: Backend) -> None:
     b.journal.close()
 
 
-def test_final_refusals_are_journaled_and_acknowledged_after_resume(cfg, tmp_path):
+def test_final_refusals_are_journaled_and_acknowledged_after_resume(cfg, tmp_path, monkeypatch):
+    monkeypatch.setattr(backend_module, "UNKNOWN_KEYFRAME_WAIT_S", 0.0)
     cfg.refinement.enabled = False
     run = tmp_path / "run"
     b = Backend.create(cfg, run)
@@ -358,15 +361,26 @@ def test_a_robot_keyframes_and_odometry_come_from_one_source(cfg):
     b.close()
 
 
-def test_a_loop_to_another_sources_keyframe_that_has_not_come_waits_unacknowledged(cfg):
+def test_a_message_whose_keyframe_has_not_come_waits_unacknowledged_then_is_refused(cfg, monkeypatch):
+    """Under load a front-end's keyframe can come after its odometry (lost, then re-sent): refused for good, the
+    odometry would cut the robot's chain in two. It stays unacknowledged until the keyframe comes, or for good
+    once it has waited UNKNOWN_KEYFRAME_WAIT_S."""
     b = Backend.create(cfg, None, workers=False)
     b.submit(kf(0, 0))
-    loop = odo(1, 0, 0, robot="r1", kind=RelativeKind.LOOP, from_robot="r2")
-    with pytest.raises(InputRejected, match="not acknowledged until it comes") as refused:
-        b.submit(loop)
-    assert not refused.value.final and b.acked("fe-r1") == 0
+    for msg in (odo(1, 0, 1), odo(2, 0, 0, robot="r1", kind=RelativeKind.LOOP, from_robot="r2")):
+        with pytest.raises(InputRejected, match="not acknowledged until it comes") as refused:
+            b.submit(msg)
+        assert not refused.value.final
+    assert b.acked("fe-r1") == 0
+    b.submit(kf(3, 1, x=1.0))
     b.submit(kf(0, 0, robot="r2", x=3.0))
-    assert b.submit(loop) is SubmitStatus.ACCEPTED  # the re-send, once it has come
+    assert b.submit(odo(1, 0, 1)) is SubmitStatus.ACCEPTED  # the re-sends, once they have come
+    assert b.submit(odo(2, 0, 0, robot="r1", kind=RelativeKind.LOOP, from_robot="r2")) is SubmitStatus.ACCEPTED
+    assert b.acked("fe-r1") == 3
+    monkeypatch.setattr(backend_module, "UNKNOWN_KEYFRAME_WAIT_S", 0.0)
+    with pytest.raises(InputRejected, match="no Keyframe within") as refused:
+        b.submit(odo(4, 1, 9))
+    assert refused.value.final and b.acked("fe-r1") == 4
     b.close()
 
 

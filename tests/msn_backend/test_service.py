@@ -519,3 +519,18 @@ def test_a_fatal_error_stops_serve_at_once_with_its_journal_intact(cfg, tmp_path
     resumed = Backend.resume(tmp_path / "run", workers=False)
     assert resumed.summary()["poses"] == 1
     resumed.close()
+
+
+def test_create_or_resume_starts_a_session_then_carries_it_on(backend_process, tmp_path):
+    """What a supervisor runs (deploy/msn-backend.service): the same command line for the first start and every
+    restart."""
+    run = tmp_path / "supervised"
+    first = backend_process(run, extra_args=["--create-or-resume"])
+    with BackendClient([first.endpoint], robot="r1", source="fe") as c:
+        assert c.wait_backend(20)
+        c.send(c.stamp(Keyframe, id=0, T_world_cam=Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])))
+        assert c.wait_acked(timeout=20)
+    first.signal(signal.SIGKILL)
+    first.wait()
+    again = backend_process(run, port=first.port, extra_args=["--create-or-resume"])
+    assert query_json(again.endpoint)["poses"] == 1
