@@ -44,6 +44,14 @@ def odo(seq, a, b, robot="r1", kind=RelativeKind.ODOMETRY, **kw):
     )
 
 
+def two_poses(b: Backend) -> Backend:
+    """Keyframes 0 and 1 of r1 with the odometry between them, committed (seqs 0-2)."""
+    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
+        b.submit(m)
+    b.commit()
+    return b
+
+
 def test_duplicates_and_rejections_lose_nothing(cfg, monkeypatch):
     monkeypatch.setattr(backend_module, "UNKNOWN_KEYFRAME_WAIT_S", 0.0)  # an unknown keyframe: refused for good
     b = Backend.create(cfg, None, workers=False)
@@ -188,10 +196,7 @@ def test_reused_seq_with_different_content_is_rejected(cfg):
 def test_replayed_messages_are_acknowledged_after_resume(cfg, tmp_path):
     cfg.refinement.enabled = False
     run = tmp_path / "run"
-    b = Backend.create(cfg, run)
-    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
-        b.submit(m)
-    b.commit()
+    b = two_poses(Backend.create(cfg, run))
     b.flush()
     b.journal.close()  # a crash: no close()
     resumed = Backend.resume(run, workers=False)
@@ -393,10 +398,7 @@ def test_a_record_the_graph_cannot_take_is_quarantined_live_and_on_replay(cfg, t
     cfg.refinement.enabled = False
     cfg.loops.trust_frontend_loops = True  # a loop message is a record at once
     run = tmp_path / "run"
-    b = Backend.create(cfg, run)
-    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
-        b.submit(m)
-    b.commit()
+    b = two_poses(Backend.create(cfg, run))
     real_update = GraphCore.update
 
     def update(self, new_records=(), new_values=None, remove=()):
@@ -449,10 +451,7 @@ def test_a_full_disk_refuses_new_input_unacknowledged_and_loses_nothing(cfg, tmp
 
     cfg.refinement.enabled = False
     run = tmp_path / "run"
-    b = Backend.create(cfg, run)
-    for m in [kf(0, 0), kf(1, 1, x=1.0), odo(2, 0, 1)]:
-        b.submit(m)
-    b.commit()
+    b = two_poses(Backend.create(cfg, run))
     b.flush()
     assert b.acked("fe-r1") == 2
     journal = run / "journal.msnj"
