@@ -280,7 +280,7 @@ class LoopCloser:
         fresh: list[Loop] = []
         for lp in ready:
             o = lp.oriented
-            if self.cfg.mahalanobis and same_frame(o.robot_new, o.robot_old) and self._gate(view, lp):
+            if self.cfg.mahalanobis and same_frame(o.robot_new, o.robot_old) and self._gate_or_refuse(view, lp):
                 decided.append(lp)
                 continue
             if not self.cfg.pcm:
@@ -295,6 +295,16 @@ class LoopCloser:
                 self._pool_changed = True
             decided += self._run_pcm(view)
         return decided
+
+    def _gate_or_refuse(self, view: EstimateView, lp: Loop) -> bool:
+        """:meth:`_gate`, with a failure of its arithmetic (an estimate or covariance nobody foresaw) refusing that
+        loop rather than the commit it is decided in."""
+        try:
+            return self._gate(view, lp)
+        except Exception as exc:  # noqa: BLE001 - one loop's failure, not the graph node's
+            log.exception("the Mahalanobis gate failed on loop %d", lp.loop_id)
+            lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, f"the gate failed: {type(exc).__name__}: {exc}")
+            return True
 
     def _gate(self, view: EstimateView, lp: Loop) -> bool:
         """The Mahalanobis gate; True when it decided the loop (accepted or rejected), False to pass it on.
@@ -436,13 +446,18 @@ class LoopCloser:
         return T_ij, cov
 
     def _consistent(self, view: EstimateView, a: Loop, b: Loop) -> bool | None:
-        """None when the pair cannot be compared (no odometry chain between their ends)."""
+        """None when the pair cannot be compared (no odometry chain between their ends, or its arithmetic
+        failed: a pair without a verdict, rather than a commit that fails)."""
         oa, ob = a.oriented, b.oriented
-        seg_a = self._segment(view, oa.robot_new, oa.key_new, oa.id_new, ob.key_new, ob.id_new)
-        seg_b = self._segment(view, oa.robot_old, ob.key_old, ob.id_old, oa.key_old, oa.id_old)
-        if seg_a is None or seg_b is None:
+        try:
+            seg_a = self._segment(view, oa.robot_new, oa.key_new, oa.id_new, ob.key_new, ob.id_new)
+            seg_b = self._segment(view, oa.robot_old, ob.key_old, ob.id_old, oa.key_old, oa.id_old)
+            if seg_a is None or seg_b is None:
+                return None
+            d2 = gates.cycle_d2(oa.T_new_old, oa.cov, seg_a, ob.T_new_old, ob.cov, seg_b)
+        except Exception:  # noqa: BLE001
+            log.exception("PCM could not compare loops %d and %d", a.loop_id, b.loop_id)
             return None
-        d2 = gates.cycle_d2(oa.T_new_old, oa.cov, seg_a, ob.T_new_old, ob.cov, seg_b)
         return d2 <= self._pcm_threshold
 
     def _pair(self, view: EstimateView, a: Loop, b: Loop) -> bool | None:

@@ -486,3 +486,28 @@ def test_a_full_disk_refuses_new_input_unacknowledged_and_loses_nothing(cfg, tmp
     np.testing.assert_allclose(pose_rows(resumed.core.estimate())[1], live, atol=1e-9)
     assert resumed.acked("fe-r1") == 6
     resumed.close()
+
+
+def test_a_loop_whose_gate_fails_is_refused_and_the_commit_goes_on(cfg, monkeypatch):
+    """The loop pipeline's arithmetic failing on one loop (here: the gate's residual raises) refuses that loop;
+    the commit it is decided in, and the graph, go on."""
+    from msn_backend.loops import closer
+
+    b = two_poses(Backend.create(cfg, None, workers=False))
+
+    def broken(*_a, **_kw):
+        raise ValueError("singular matrix")
+
+    monkeypatch.setattr(closer.gates, "residual_d2", broken)
+    b.submit(odo(3, 1, 0, kind=RelativeKind.LOOP))
+    b.submit(kf(4, 2, x=2.0))
+    b.submit(odo(5, 1, 2))
+    b.commit()
+    b.commit()  # the loop's keyframes are in: it is decided now
+    refused = [e for e in b.events if e.kind is EventKind.LOOP_REJECTED]
+    assert refused and "the gate failed: ValueError: singular matrix" in refused[-1].message
+    monkeypatch.undo()
+    b.submit(kf(6, 3, x=3.0))
+    b.submit(odo(7, 2, 3))
+    assert b.commit() is not None and b.core.has_key(b.keys.pose("r1", 3))
+    b.close()
