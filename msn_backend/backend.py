@@ -331,13 +331,13 @@ class Backend:
                 log.error("refinement worker failed: %s", exc)
             worker.kill()
         if final:
-            out = refine_graph(
-                self.core.factor_graph(),
-                self.core.estimate(),
-                rc.final_initialization,
-                rc.max_iterations,
-                rc.relative_error_tol,
-            )
+            # Of the measured factors: damping priors never reach the final solve (LM damps by itself).
+            estimate = self.core.estimate()
+            args = (rc.final_initialization, rc.max_iterations, rc.relative_error_tol)
+            out = refine_graph(self.core.measured_graph(), estimate, *args)
+            if out.error and self.core.damping:
+                log.warning("final refinement without the damping priors failed (%s); with them", out.error)
+                out = refine_graph(self.core.factor_graph(), estimate, *args)
             self._handle_reply(reply_from_outcome(out), final=True)
             self._final_check()
         if worker is not None:
@@ -1050,7 +1050,7 @@ class Backend:
         init = initialization or self.cfg.refinement.initialization
         check = self._check_request()
         if check is None:
-            self._worker.submit(self.core.records, self.core.estimate(), init)
+            self._worker.submit(self._measured_records(), self.core.estimate(), init)
         else:
             base, candidates, accepted, proposed, self._check_ids = check
             self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
@@ -1095,8 +1095,8 @@ class Backend:
         candidate = self._merged(
             arrays_to_values(reply.keys, np.frombuffer(reply.poses).reshape(-1, 7)), current_values
         )
-        current = self.core.error(current_values)
-        proposed = self.core.error(candidate)
+        current = self.core.measured_error(current_values)  # what was measured: damping is the solver's, not ours
+        proposed = self.core.measured_error(candidate)
         applied = proposed < current * threshold
         self._back_off(applied)
         if applied:
@@ -1138,6 +1138,10 @@ class Backend:
 
     # -- the consistency check ----------------------------------------------------------------------------
 
+    def _measured_records(self) -> list[FactorRecord]:
+        """The graph's records without its damping priors (what batch solves and checks work on)."""
+        return [r for r in self.core.records if r.kind is not FactorKind.DAMPING]
+
     def _check_request(self):
         """What a consistency check weighs: (every record but the accepted loops, each measured loop's record,
         whether the graph has it, whether the layers proposed it, its loop id); None when it is off or there is
@@ -1150,7 +1154,7 @@ class Backend:
             return None
         accepted = [lp.status is LoopStatus.ACCEPTED for lp in loops]
         in_graph = {lp.record_id for lp, a in zip(loops, accepted, strict=True) if a}
-        base = [r for r in self.core.records if r.id not in in_graph]
+        base = [r for r in self._measured_records() if r.id not in in_graph]
         # The factors the graph has (a reinstated loop's may still wait for the next update), each written from its
         # newer end: the same factor, and the check's arithmetic then cannot depend on the direction it was sent.
         records = [self._oriented_record(lp) for lp in loops]
@@ -1221,7 +1225,7 @@ class Backend:
             checked_loops=len(ids),
             check_limit=reply.limit,
         )
-        before = self.core.error()
+        before = self.core.measured_error()
         if self.journal is not None:
             self._append(entry)
         self._apply_decisions(entry)
@@ -1376,7 +1380,8 @@ class Backend:
             "submaps": int((kinds_of_keys == ord(SUBMAP_CHR)).sum()),
             "factors": len(self.core.records),
             "factors_by_kind": kinds,
-            "error": self.core.error() if self.core.records else 0.0,
+            "error": self.core.measured_error() if self.core.records else 0.0,
+            "damping_factors": len(self.core.damping),
             "graph_version": self.core.version,
             "updates": self.stats.updates,
             "messages": self.stats.messages,

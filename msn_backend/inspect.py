@@ -531,7 +531,7 @@ def error_history(run_dir: str | Path, max_points: int = 300) -> list[HistoryPoi
 
     def sample(n: int, refinement: bool = False) -> None:
         core = backend.core
-        err = core.error() if core.records else 0.0
+        err = core.measured_error() if core.records else 0.0
         out.append(HistoryPoint(n, core.version, float(err), len(core.records), len(core.keys()), refinement))
 
     n = 0

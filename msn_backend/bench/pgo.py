@@ -216,7 +216,7 @@ def run(
 
     robot = backend.keys.robots[0]
     records = backend.core.records
-    final_error = backend.core.error()
+    final_error = backend.core.measured_error()
     odo = odometry_initialization(path, cfg, lambda i: backend.keys.pose(robot, i))
     rc = cfg.refinement
     batch = {  # "odometry": LM from the composed odometry chain; "chordal": from gtsam.InitializePose3

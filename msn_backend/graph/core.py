@@ -173,6 +173,28 @@ class GraphCore:
         """
         return self._isam.getFactorsUnsafe()
 
+    @property
+    def damping(self) -> list[int]:
+        """Ids of the damping priors in the graph (negative: the core's own records)."""
+        return [rid for rid in self._records if rid < 0]
+
+    def measured_graph(self) -> gtsam.NonlinearFactorGraph:
+        """iSAM2's factors without the damping priors: the graph of what was measured, for batch solves and
+        the errors a session reports (a damping prior is the solver's crutch, not a measurement)."""
+        if not self.damping:
+            return self.factor_graph()
+        old = self._isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for r in self._records.values():
+            if r.id >= 0:
+                slot = self._slot.get(r.id)
+                graph.add(old.at(slot) if slot is not None else to_gtsam(r))
+        return graph
+
+    def measured_error(self, values: gtsam.Values | None = None) -> float:
+        """:meth:`error` of the measured factors only (see :meth:`measured_graph`)."""
+        return self.measured_graph().error(self.estimate() if values is None else values)
+
     def estimate(self) -> gtsam.Values:
         return self._isam.calculateEstimate()
 
@@ -319,7 +341,8 @@ class GraphCore:
         """Replace the linearization point with a batch result; keys missing from it keep their estimates.
 
         ``remove`` and ``add`` change records in the same rebuild (loops a consistency check retracted or
-        reinstated); added records may only join keys the graph has.
+        reinstated); added records may only join keys the graph has. Damping priors go with every re-seed where
+        the graph is determined without them (they are temporary); where it is not, they all stay.
         """
         t0 = time.perf_counter()
         before = self.estimate()
@@ -336,16 +359,23 @@ class GraphCore:
                 raise GraphCoreError(f"record {r.id} ({r.kind}) joins keys the graph does not have: {missing}")
         removed = [rid for rid in remove if rid in self._records]
         self._drop(removed)
+        damping = {rid: self._records.pop(rid) for rid in self.damping}
         for r in add:
             self._records[r.id] = r
         recoveries: list[int] = []
         try:
             self.rebuild(seed)
-        except RuntimeError as exc:  # a batch point can leave a weakly tied key singular where iSAM2's was not
-            key = indeterminant_key(exc)
-            if key is None:
+        except RuntimeError as exc:
+            if indeterminant_key(exc) is None:
                 raise
-            recoveries = self._recover(key, seed)
+            self._records.update(damping)  # not determined without them yet: they stay
+            try:
+                self.rebuild(seed)
+            except RuntimeError as exc:  # a batch point can leave a weakly tied key singular where iSAM2's was not
+                key = indeterminant_key(exc)
+                if key is None:
+                    raise
+                recoveries = self._recover(key, seed)
         self.version += 1
         return UpdateResult(
             version=self.version,

@@ -214,7 +214,7 @@ class LiveRecording:
             rec.log("world/submaps/anchors", rr.Points3D(rows[is_anchor, :3], colors=[COLOURS["submap"]], radii=[0.08]))
             self._log_bounds(keys, rows)
 
-        error = float(core.error(estimate)) if records else 0.0
+        error = float(core.measured_error(estimate)) if records else 0.0
         new = backend.latency.count - self._latencies_seen
         latencies = list(backend.latency.recent)[-new:] if new > 0 else []
         self._latencies_seen = backend.latency.count

@@ -257,3 +257,24 @@ def _values(values: dict) -> gtsam.Values:
     for k, T in values.items():
         out.insert(k, T)
     return out
+
+
+def test_damping_leaves_with_the_next_reseed_once_the_graph_is_determined(cfg):
+    """A recovery's damping prior is temporary: a re-seed after the keys it held are tied to the map drops it;
+    a re-seed while they still float keeps it. Errors of what was measured leave it out."""
+    core = GraphCore(cfg.graph)
+    recs, values = chain_records(3)
+    core.update(recs, values)
+    floating = between_record(9, FactorKind.LOOP, 10, 11, msg_from_pose3(gtsam.Pose3()), COV)
+    core.update([floating], {10: gtsam.Pose3(), 11: gtsam.Pose3()})
+    assert core.damping
+    core.reseed(core.estimate())
+    assert core.damping, "10 and 11 still float: the damping must stay"
+    measured = graph_from_records([r for r in core.records if r.kind is not FactorKind.DAMPING])
+    assert core.measured_error() == pytest.approx(measured.error(core.estimate()))
+    tie = between_record(12, FactorKind.ODOMETRY, 2, 10, msg_from_pose3(gtsam.Pose3()), COV)
+    core.update([tie])
+    result = core.reseed(core.estimate())
+    assert not core.damping and not result.recoveries
+    assert not any(r.kind is FactorKind.DAMPING for r in core.records)
+    assert core.measured_error() == pytest.approx(core.error())
