@@ -78,4 +78,5 @@ def stream_to_backend(
         batches, connect, robot=robot, source=source, rate_hz=rate_hz, timeout_s=timeout_s, progress=progress
     )
     poses = sent.pop("batches")
-    return {"path": str(graph.path), "robot": robot, "source": source, "poses": poses, **sent}
+    skipped = len(graph.skipped)
+    return {"path": str(graph.path), "robot": robot, "source": source, "poses": poses, "skipped_edges": skipped, **sent}

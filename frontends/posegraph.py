@@ -14,6 +14,7 @@ that do not chain pose i to i+1 or list edges out of order are handled.
 from __future__ import annotations
 
 import heapq
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -25,11 +26,26 @@ from factors.builders import msg_from_pose3, pose3_from_msg
 from factors.covariance import SWAP_ROT_TRANS, information_to_covariance, upper_triangle_to_matrix
 from msn_backend.schema import Keyframe, Pose, RelativeKind, RelativePose
 
+log = logging.getLogger(__name__)
+
 # Edge as parsed: T_i_j and its covariance in GTSAM order.
 
 
 class PoseGraphError(ValueError):
     """A malformed pose-graph file; the message names the file, line and reason."""
+
+
+class BadEdge(ValueError):
+    """A well-formed edge whose measurement cannot be used (an information matrix that is not positive
+    definite): it is skipped with a warning naming its line, as the backend would refuse it."""
+
+
+def _covariance(info: np.ndarray) -> np.ndarray:
+    try:
+        return information_to_covariance(info)
+    except ValueError as exc:
+        eig = np.linalg.eigvalsh(0.5 * (info + info.T)).min() if np.all(np.isfinite(info)) else float("nan")
+        raise BadEdge(f"{exc} (smallest eigenvalue {eig:.3g})") from None
 
 
 @dataclass
@@ -47,6 +63,8 @@ class PoseGraph:
     planar: bool
     vertices: dict[int, Pose] = field(default_factory=dict)
     edges: list[Edge] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    """Edges left out, each with its line and reason (see :class:`BadEdge`)."""
 
     @property
     def pose_ids(self) -> list[int]:
@@ -124,6 +142,9 @@ def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGr
             tag, rest = tokens[0], tokens[1:]
             try:
                 _parse_line(graph, tag, rest, lineno, planar_lift_sigma, kinds)
+            except BadEdge as exc:  # one bad measurement: that edge is refused, the rest of the file streams
+                graph.skipped.append(f"{path}:{lineno}: {tag}: {exc}; edge skipped")
+                log.warning("%s", graph.skipped[-1])
             except ValueError as exc:
                 raise PoseGraphError(f"{path}:{lineno}: {tag}: {exc}") from None
     if "2d" in kinds and "3d" in kinds:
@@ -154,13 +175,13 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         i, j = _ids(rest, 2)
         v = _floats(rest[2:], 7 + 21, "measurement + information")
         info = upper_triangle_to_matrix(v[7:], 6)[np.ix_(SWAP_ROT_TRANS, SWAP_ROT_TRANS)]
-        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_xyzw(*v[3:7])), information_to_covariance(info), lineno))
+        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_xyzw(*v[3:7])), _covariance(info), lineno))
         kinds.add("3d")
     elif tag == "EDGE3":
         i, j = _ids(rest, 2)
         v = _floats(rest[2:], 6 + 21, "measurement + information")
         info = upper_triangle_to_matrix(v[6:], 6)
-        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_from_rpy(*v[3:6])), information_to_covariance(info), lineno))
+        _add_edge(graph, Edge(i, j, Pose(t=v[0:3], q=_quat_from_rpy(*v[3:6])), _covariance(info), lineno))
         kinds.add("3d")
     elif tag in ("EDGE_SE2", "EDGE2"):
         i, j = _ids(rest, 2)
@@ -170,7 +191,7 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         else:  # TORO: I11 I12 I22 I33 I13 I23
             i11, i12, i22, i33, i13, i23 = v[3:]
             info = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
-        cov = _lift_planar_cov(information_to_covariance(info), sigma)
+        cov = _lift_planar_cov(_covariance(info), sigma)
         _add_edge(graph, Edge(i, j, _planar_pose(*v[0:3]), cov, lineno))
         kinds.add("2d")
     elif tag == "FIX":

@@ -99,7 +99,6 @@ def test_stream_without_vertices_composes_guesses():
         ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 nan", "non-finite"),
         ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 0", "zero or non-finite norm"),
         ("VERTEX_XYZ 3 1 2 3", "unsupported record type"),
-        ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 -1", "not positive definite"),
         ("EDGE_SE2 a 1 1 0 0 1 0 0 1 0 1", "invalid literal"),
     ],
 )
@@ -109,6 +108,19 @@ def test_malformed_lines_name_line_and_reason(tmp_path, line, reason):
     with pytest.raises(PoseGraphError) as exc:
         read_pose_graph(p)
     assert f"{p}:4:" in str(exc.value) and reason in str(exc.value)
+
+
+def test_an_edge_with_an_indefinite_information_matrix_is_skipped_with_its_line(tmp_path, caplog):
+    """One bad measurement refuses that edge, not the file (a 5,750-pose indoor graph has one such edge)."""
+    p = tmp_path / "one-bad-edge.g2o"
+    good = "EDGE_SE2 {} {} 1 0 0 1 0 0 1 0 1\n"
+    p.write_text(good.format(0, 1) + "EDGE_SE2 1 2 1 0 0 1 0 0 1 0 -1\n" + good.format(1, 2) + good.format(2, 3))
+    graph = read_pose_graph(p)
+    assert [(e.i, e.j) for e in graph.edges] == [(0, 1), (1, 2), (2, 3)]
+    assert len(graph.skipped) == 1 and f"{p}:2: EDGE_SE2" in graph.skipped[0]
+    assert "not positive definite" in graph.skipped[0] and "smallest eigenvalue -1" in graph.skipped[0]
+    assert any("edge skipped" in r.message for r in caplog.records)
+    assert len(plan(graph)) == 4
 
 
 def test_disconnected_graph(tmp_path):
