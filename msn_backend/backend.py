@@ -213,6 +213,7 @@ class Backend:
         """Sources that re-sent something already acknowledged since the service last looked (it acks them again)."""
         self.storage_error: str | None = None
         """Why the journal cannot be written, while it cannot."""
+        self._snapshot_failing = False
         self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
         self._robots_with_prior: set[str] = set()
         self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
@@ -408,8 +409,7 @@ class Backend:
             return SubmitStatus.DUPLICATE
         if self.journal is not None and not self._replaying and not self._storage_ok():
             exc = InputRejected(msg, "storage", f"{self.storage_error}; not acknowledged, send it again", final=False)
-            self.stats.rejected += 1
-            self._emit_refusal(msg, exc)
+            self._refuse(msg, digest, exc)
             raise exc
         try:
             try:
@@ -906,15 +906,15 @@ class Backend:
         quarantined: list[int] = []
         results: list[UpdateResult] = []
         for r in ready:
-            if r.id in skip:
-                self._quarantine(r, "left out as when it was journaled")
-                quarantined.append(r.id)
-                continue
-            new = {k: values[k] for k in r.keys if k in values and not self.core.has_key(k)}
-            try:
-                results.append(self.core.update([r], new))
-            except GraphCoreError as exc:
-                self._quarantine(r, str(exc))
+            why = "left out as when it was journaled" if r.id in skip else None
+            if why is None:
+                new = {k: values[k] for k in r.keys if k in values and not self.core.has_key(k)}
+                try:
+                    results.append(self.core.update([r], new))
+                except GraphCoreError as exc:
+                    why = str(exc)
+            if why is not None:
+                self._quarantine(r, why)
                 quarantined.append(r.id)
         if remove:  # weak gauge priors of robots that joined the map: out once their links are in
             try:
@@ -1050,7 +1050,7 @@ class Backend:
         init = initialization or self.cfg.refinement.initialization
         check = self._check_request()
         if check is None:
-            self._worker.submit(self._measured_records(), self.core.estimate(), init)
+            self._worker.submit(self.core.measured_records(), self.core.estimate(), init)
         else:
             base, candidates, accepted, proposed, self._check_ids = check
             self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
@@ -1138,10 +1138,6 @@ class Backend:
 
     # -- the consistency check ----------------------------------------------------------------------------
 
-    def _measured_records(self) -> list[FactorRecord]:
-        """The graph's records without its damping priors (what batch solves and checks work on)."""
-        return [r for r in self.core.records if r.kind is not FactorKind.DAMPING]
-
     def _check_request(self):
         """What a consistency check weighs: (every record but the accepted loops, each measured loop's record,
         whether the graph has it, whether the layers proposed it, its loop id); None when it is off or there is
@@ -1154,7 +1150,7 @@ class Backend:
             return None
         accepted = [lp.status is LoopStatus.ACCEPTED for lp in loops]
         in_graph = {lp.record_id for lp, a in zip(loops, accepted, strict=True) if a}
-        base = [r for r in self._measured_records() if r.id not in in_graph]
+        base = [r for r in self.core.measured_records() if r.id not in in_graph]
         # The factors the graph has (a reinstated loop's may still wait for the next update), each written from its
         # newer end: the same factor, and the check's arithmetic then cannot depend on the direction it was sent.
         records = [self._oriented_record(lp) for lp in loops]
@@ -1324,13 +1320,17 @@ class Backend:
         )
 
     def write_snapshot(self) -> None:
-        """A snapshot is a cache of the journal: one that cannot be written (a full disk) is skipped, said once."""
+        """A snapshot is a cache of the journal: one that cannot be written (a full disk) is skipped, and said
+        once until one is written again."""
         try:
             self.session.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
         except OSError as exc:
-            if self.storage_error is None:
+            if not self._snapshot_failing:
+                log.error("cannot write a snapshot: %s", exc)
                 self.emit(EventKind.STORAGE, f"cannot write a snapshot: {exc}")
-            log.error("cannot write a snapshot: %s", exc)
+            self._snapshot_failing = True
+            return
+        self._snapshot_failing = False
 
     def trajectories(self) -> dict[str, tuple[list[int], np.ndarray]]:
         """Per robot, keyframe stamps and [x y z qx qy qz qw] rows, ordered by stamp."""

@@ -30,6 +30,7 @@ from factors.records import FactorKind, FactorRecord, RobustKernelKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
 from msn_backend.config import Config
+from msn_backend.errors import first_line
 from msn_backend.loops import gates
 from msn_backend.loops.closer import Loop, LoopStatus
 
@@ -147,7 +148,7 @@ def run(
         try:
             return solve()
         except RuntimeError as exc:
-            failures[f"{name}_error"] = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            failures[f"{name}_error"] = first_line(exc)
             return None
 
     def ate_of(values: gtsam.Values | None) -> float:

@@ -19,6 +19,7 @@ from frontends.posegraph import PoseGraph, plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.config import Config, Initialization
+from msn_backend.errors import first_line
 from msn_backend.graph.refine import refine
 
 Progress = Callable[[int, int], None]
@@ -161,7 +162,7 @@ def _pass(batches, decoded, cfg: Config, run_dir: Path | None, progress: Progres
             try:
                 bare.step(decoded[n])
             except RuntimeError as exc:
-                failed = f"update {n}: {str(exc).strip().splitlines()[0]}"
+                failed = f"update {n}: {first_line(exc)}"
                 bare = None
             return clock() - t
 

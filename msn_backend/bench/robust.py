@@ -34,6 +34,7 @@ from msn_backend.backend import Backend
 from msn_backend.bench.loops import ate_m
 from msn_backend.bench.pgo import feed, odometry_values
 from msn_backend.config import Config
+from msn_backend.errors import first_line
 from msn_backend.loops import gates
 from msn_backend.loops.closer import LoopStatus
 
@@ -169,15 +170,10 @@ def best_optimum(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> tupl
             attempts[name] = f"{err:.9g}"
             found.append((err, values))
         except RuntimeError as exc:
-            attempts[name] = f"failed: {_first_line(exc)}"
+            attempts[name] = f"failed: {first_line(exc)}"
     if not found:
         raise RuntimeError(f"no batch optimum of the clean graph could be computed: {attempts}")
     return min(found, key=lambda f: f[0])[1], attempts
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 @dataclasses.dataclass
@@ -222,7 +218,7 @@ def baselines(spoiled: PoseGraph, key: Callable[[int], int], cfg: Config, score:
             s = score(solve())
             out[f"{name}_error_ratio"], out[f"{name}_ate_m"] = s.error_ratio, s.ate_rmse_m
         except RuntimeError as exc:
-            out[f"{name}_error"] = _first_line(exc)
+            out[f"{name}_error"] = first_line(exc)
         out[f"{name}_s"] = time.perf_counter() - t0
     return out
 

@@ -21,6 +21,7 @@ import numpy as np
 from factors.builders import msg_from_pose3, prior_record, to_gtsam
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend.config import GraphConfig
+from msn_backend.errors import first_line
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +47,6 @@ class GraphCoreError(RuntimeError):
 
 class GraphCoreBroken(RuntimeError):
     """The graph's state is lost (a broken invariant): the process should stop and be resumed from its journal."""
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 @dataclass
@@ -175,21 +171,19 @@ class GraphCore:
 
     @property
     def damping(self) -> list[int]:
-        """Ids of the damping priors in the graph (negative: the core's own records)."""
-        return [rid for rid in self._records if rid < 0]
+        """Ids of the damping priors in the graph (the core's own records, from recoveries)."""
+        return [rid for rid, r in self._records.items() if r.kind is FactorKind.DAMPING]
+
+    def measured_records(self) -> list[FactorRecord]:
+        """:attr:`records` without the damping priors: what was measured."""
+        return [r for r in self._records.values() if r.kind is not FactorKind.DAMPING]
 
     def measured_graph(self) -> gtsam.NonlinearFactorGraph:
         """iSAM2's factors without the damping priors: the graph of what was measured, for batch solves and
         the errors a session reports (a damping prior is the solver's crutch, not a measurement)."""
         if not self.damping:
             return self.factor_graph()
-        old = self._isam.getFactorsUnsafe()
-        graph = gtsam.NonlinearFactorGraph()
-        for r in self._records.values():
-            if r.id >= 0:
-                slot = self._slot.get(r.id)
-                graph.add(old.at(slot) if slot is not None else to_gtsam(r))
-        return graph
+        return self._graph_of(self.measured_records())
 
     def measured_error(self, values: gtsam.Values | None = None) -> float:
         """:meth:`error` of the measured factors only (see :meth:`measured_graph`)."""
@@ -249,13 +243,13 @@ class GraphCore:
         except RuntimeError as exc:
             key = indeterminant_key(exc)
             before = self._estimate_with(new_values)
-            saved = dict(self._records), dict(self._slot), len(self.removed), self._next_damping_id
+            saved = self._saved()
             for r in new_records:
                 self._records[r.id] = r
             self._drop(remove)
             try:
                 if key is None:
-                    raise GraphCoreError(f"iSAM2 update failed: {_first_line(exc)}") from exc
+                    raise GraphCoreError(f"iSAM2 update failed: {first_line(exc)}") from exc
                 recoveries = self._recover(key, before)
             except GraphCoreError:
                 self._restore(saved, before)
@@ -296,10 +290,10 @@ class GraphCore:
             except RuntimeError as exc:  # relinearized, a weakly tied key can turn singular
                 key = indeterminant_key(exc)
                 seed = self.estimate()
-                saved = dict(self._records), dict(self._slot), len(self.removed), self._next_damping_id
+                saved = self._saved()
                 try:
                     if key is None:
-                        raise GraphCoreError(f"iSAM2 relinearization failed: {_first_line(exc)}") from exc
+                        raise GraphCoreError(f"iSAM2 relinearization failed: {first_line(exc)}") from exc
                     recoveries = self._recover(key, seed)
                 except GraphCoreError:
                     self._restore(saved, seed)  # the steps are only a refinement: stop them
@@ -311,13 +305,7 @@ class GraphCore:
         """Fresh iSAM2 from the active records, linearized at ``values`` (default: the current estimate)."""
         seed = self._estimate_with({}) if values is None else values
         ordered = list(self._records.values())
-        # Factors are immutable: the new iSAM2 shares the old one's, and builds only those it never had
-        # (records of an update that failed, damping priors).
-        old = self._isam.getFactorsUnsafe()
-        graph = gtsam.NonlinearFactorGraph()
-        for r in ordered:
-            slot = self._slot.get(r.id)
-            graph.add(old.at(slot) if slot is not None else to_gtsam(r))
+        graph = self._graph_of(ordered)
         used = gtsam.Values()
         for k in sorted({k for r in ordered for k in r.keys}):
             used.insert(k, seed.atPose3(k))
@@ -449,6 +437,20 @@ class GraphCore:
             if nxt in times:
                 pending += sorted({k for r in self._records.values() if nxt in r.keys for k in r.keys} - set(times))
         raise GraphCoreError(f"graph stays indeterminant after damping keys {damped}")
+
+    def _graph_of(self, records: list[FactorRecord]) -> gtsam.NonlinearFactorGraph:
+        """The records' factors. Factors are immutable: iSAM2's own are shared, and only those it never had are
+        built (records of an update that failed, damping priors)."""
+        old = self._isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for r in records:
+            slot = self._slot.get(r.id)
+            graph.add(old.at(slot) if slot is not None else to_gtsam(r))
+        return graph
+
+    def _saved(self) -> tuple:
+        """What :meth:`_restore` goes back to."""
+        return dict(self._records), dict(self._slot), len(self.removed), self._next_damping_id
 
     def _restore(self, saved: tuple, seed: gtsam.Values) -> None:
         """Back to the graph before an update that failed: its records out, the removed ones in, rebuilt.

@@ -21,6 +21,7 @@ import numpy as np
 from factors.builders import graph_from_records, pose3_from_array, pose_rows
 from factors.records import FactorRecord
 from msn_backend.config import Initialization, RefinementConfig
+from msn_backend.errors import first_line
 from msn_backend.loops import consistency
 
 
@@ -143,7 +144,7 @@ def refine_graph(
             result, iters = _lm(graph, start, max_iterations, relative_error_tol)
             err = graph.error(result)
         except RuntimeError as exc:
-            attempts[name] = f"failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"
+            attempts[name] = f"failed: {first_line(exc)}"
             continue
         if not np.isfinite(err):
             attempts[name] = "failed: non-finite error"

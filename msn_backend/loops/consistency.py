@@ -23,6 +23,7 @@ import numpy as np
 
 from factors.builders import graph_from_records, pose3_from_msg
 from factors.records import FactorRecord, RobustKernelKind
+from msn_backend.errors import first_line
 from msn_backend.loops import gates
 
 OUTLIER_COST = 2.0
@@ -262,7 +263,7 @@ def check(
             values = make()
             starts.append((name, values, residuals(values)))
         except RuntimeError as exc:
-            attempts[name] = f"failed: {_first_line(exc)}"
+            attempts[name] = f"failed: {first_line(exc)}"
 
     live = [i for i, a in enumerate(accepted) if a]
     attempt("live", lambda: lm_of(base + [candidates[i] for i in live], initial))
@@ -337,7 +338,7 @@ def check(
                     break
                 best = regrown
         except RuntimeError as exc:
-            attempts[name] = f"failed: {_first_line(exc)}"
+            attempts[name] = f"failed: {first_line(exc)}"
         if best is not None:
             attempts[name] = (
                 f"{best.agreeing} of {len(candidates)} loops agree, cost {best.cost:.6g}"
@@ -381,11 +382,6 @@ def check(
     try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)
         best = solved(best.name, best.inliers, best.values, max_iterations)
     except RuntimeError as exc:
-        attempts["final"] = f"failed: {_first_line(exc)}"
+        attempts["final"] = f"failed: {first_line(exc)}"
     return Verdict(best.values, best.inliers, best.d2, t, best.name, float(best.agreeing), attempts,
                    iterations, time.perf_counter() - t0)  # fmt: skip
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
