@@ -1150,8 +1150,7 @@ class Backend:
             return None
         accepted = [lp.status is LoopStatus.ACCEPTED for lp in loops]
         in_graph = {lp.record_id for lp, a in zip(loops, accepted, strict=True) if a}
-        # With the damping priors, as refine_checked says why (CSAIL: 1.006 with them, 1.017 without).
-        base = [r for r in self.core.records if r.id not in in_graph]
+        base = [r for r in self.core.measured_records() if r.id not in in_graph]
         # The factors the graph has (a reinstated loop's may still wait for the next update), each written from its
         # newer end: the same factor, and the check's arithmetic then cannot depend on the direction it was sent.
         records = [self._oriented_record(lp) for lp in loops]

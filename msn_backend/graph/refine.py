@@ -174,8 +174,10 @@ def refine_checked(
 ) -> RefineOutcome:
     """The consistency check over ``candidates`` (see :mod:`msn_backend.loops.consistency`) as a refinement.
 
-    ``base`` keeps the graph core's damping priors (from recoveries): the check without them was tried, and on
-    CSAIL its solution ended further from the optimum of the file's own graph (error ratio 1.017 against 1.006).
+    The graph node passes ``base`` without its damping priors. With them (while damping stayed for ever) CSAIL
+    ended nearer its optimum (error ratio 1.006 against 1.017); since re-seeds drop damping once the graph is
+    determined, the check with them anchors its solution where the estimate was at each recovery:
+    ``kitti_00_2d`` fed in batches ended at error 211.5 with them and 49.161 without (twice each).
     """
     t0 = time.perf_counter()
     current = graph_from_records(base + [r for r, a in zip(candidates, accepted, strict=True) if a])
