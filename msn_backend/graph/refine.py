@@ -177,7 +177,8 @@ def refine_checked(
     The graph node passes ``base`` without its damping priors. With them (while damping stayed for ever) CSAIL
     ended nearer its optimum (error ratio 1.006 against 1.017); since re-seeds drop damping once the graph is
     determined, the check with them anchors its solution where the estimate was at each recovery:
-    ``kitti_00_2d`` fed in batches ended at error 211.5 with them and 49.161 without (twice each).
+    ``kitti_00_2d`` fed in batches ended at error 211.5 with them and 49.161 without (twice each), and
+    ``bench pgo`` on CSAIL is at its optimum without them (ratio 1.0000; 1.0108 before damping left).
     """
     t0 = time.perf_counter()
     current = graph_from_records(base + [r for r, a in zip(candidates, accepted, strict=True) if a])
