@@ -36,10 +36,15 @@ graph:
 refinement:
   # Run batch refinement of the whole graph in a worker process.
   enabled: true
-  # Background refinements: LM from the current estimate, chordal init, or best of both.
+  # Background refinements: LM from the current estimate, chordal, a spanning tree, the front-ends' guesses,
+  # or best (all of them, the lowest error wins).
   initialization: estimate
-  # The refinement at shutdown: the same choice (best: try both, keep the lower error).
-  final_initialization: estimate
+  # The refinement at shutdown: the same choice (one start can end in a local minimum).
+  final_initialization: best
+  # A background refinement after at least this many new loops tries every start (best); 0 never.
+  large_loop_event: 50
+  # Seconds for the starts after the estimate's, together; a start cut at it keeps what it reached.
+  starts_budget_s: 120.0
   # Levenberg-Marquardt iteration limit.
   max_iterations: 100
   # Levenberg-Marquardt relative error tolerance.

@@ -40,6 +40,7 @@ from msn_backend.graph.core import GraphCore, GraphCoreError, UpdateResult
 from msn_backend.graph.latency import LatencySketch
 from msn_backend.graph.refine import (
     RefinementWorker,
+    Starts,
     arrays_to_values,
     refine_checked,
     refine_graph,
@@ -192,6 +193,8 @@ class Backend:
         self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
         self.keys = KeyScheme()
         self.keyframes: dict[tuple[str, int], KeyframeState] = {}
+        self.final_attempts: dict[str, str] = {}
+        """Each start of the final refinement: its error, or why it failed (see ``refine_graph``)."""
         self.seqs = SeqTracker()
         self.stats = Stats()
         self.events: deque[Event] = deque(maxlen=10_000)
@@ -334,11 +337,15 @@ class Backend:
         if final:
             # Of the measured factors: damping priors never reach the final solve (LM damps by itself).
             estimate = self.core.estimate()
-            args = (rc.final_initialization, rc.max_iterations, rc.relative_error_tol)
+            starts = Starts(self.core.measured_records(), self.guesses(estimate), rc.starts_budget_s)
+            args = (rc.final_initialization, rc.max_iterations, rc.relative_error_tol, starts)
+            if rc.final_initialization is Initialization.BEST:
+                log.info("final refinement: %d poses, trying every start", estimate.size())
             out = refine_graph(self.core.measured_graph(), estimate, *args)
             if out.error and self.core.damping:
                 log.warning("final refinement without the damping priors failed (%s); with them", out.error)
                 out = refine_graph(self.core.factor_graph(), estimate, *args)
+            self.final_attempts = dict(out.attempts)
             self._handle_reply(reply_from_outcome(out), final=True)
             self._final_check()
         if worker is not None:
@@ -1046,11 +1053,33 @@ class Backend:
 
     # -- refinement ---------------------------------------------------------------------------------------
 
+    def guesses(self, estimate: gtsam.Values) -> gtsam.Values:
+        """The front-ends' own keyframe poses, each robot's moved rigidly onto the estimate at its first keyframe.
+
+        A later robot's ``T_world_cam`` is in its own world frame, and even the first robot's map may have moved
+        off its guesses: what a multi-start needs from them is their shape, in the estimate's frame.
+        """
+        out = gtsam.Values()
+        align: dict[str, gtsam.Pose3] = {}
+        for kf in self.keyframes.values():  # in arrival order: a robot's first keyframe comes first
+            if not estimate.exists(kf.key):
+                continue
+            T_guess = pose3_from_msg(kf.T_world_cam)
+            if kf.robot not in align:
+                align[kf.robot] = estimate.atPose3(kf.key).compose(T_guess.inverse())
+            out.insert(kf.key, align[kf.robot].compose(T_guess))
+        return out
+
     def _start_refinement(self, initialization: Initialization | None = None) -> None:
-        init = initialization or self.cfg.refinement.initialization
+        rc = self.cfg.refinement
+        init = initialization or rc.initialization
+        if 0 < rc.large_loop_event <= self.stats.loops_since_refinement:
+            init = Initialization.BEST  # a large loop event can leave iSAM2 in a basin that another start avoids
         check = self._check_request()
         if check is None:
-            self._worker.submit(self.core.measured_records(), self.core.estimate(), init)
+            estimate = self.core.estimate()
+            guesses = self.guesses(estimate) if init in (Initialization.BEST, Initialization.GUESS) else None
+            self._worker.submit(self.core.measured_records(), estimate, init, guesses=guesses)
         else:
             base, candidates, accepted, proposed, self._check_ids = check
             self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
@@ -1111,6 +1140,7 @@ class Backend:
             error_before=current,
             error_after=proposed,
             applied=int(applied),
+            **reply.attempts,
             **numbers,
         )
 
@@ -1397,6 +1427,7 @@ class Backend:
             "loops_reinstated": self.stats.reinstatements,
             "loops_confirmed": self.stats.confirmations,
             "loops_held": sum(lp.status is LoopStatus.HELD for lp in self.loops.loops),
+            "final_attempts": self.final_attempts,
             "p50_update_ms": pct(50),
             "p90_update_ms": pct(90),
             "p99_update_ms": pct(99),

@@ -70,7 +70,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = pgo.run(
-                args.path, cfg, run_dir=args.run_dir, progress=update, repeat=args.repeat, clean=args.clean
+                args.path,
+                cfg,
+                run_dir=args.run_dir,
+                progress=update,
+                repeat=args.repeat,
+                clean=args.clean,
+                best_known=args.best_known,
             )
     elif args.what == "mapping":
         from msn_backend.bench import mapping
@@ -406,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--reverse", action="store_true", help="robust: write every loop newer -> older")
     b.add_argument("--write", help="robust: also save the spoiled graph to this g2o file")
     b.add_argument("--clean", help="pgo: the outlier-free original of a spoiled file, to score the estimate on")
+    b.add_argument(
+        "--best-known", type=float, help="pgo: the best known error of the file's own objective (best_error_ratio)"
+    )
     b.add_argument("--budget-s", type=float, default=600.0, help="mapping: wall-clock training budget")
     b.add_argument("--stride", type=int, default=1, help="tracking: use every N-th frame")
     b.add_argument(

@@ -38,7 +38,13 @@ class Initialization(enum.StrEnum):
     ESTIMATE = "estimate"
     """From the values given (the current estimate, or in the benchmark the odometry chain)."""
     CHORDAL = "chordal"
+    """Chordal relaxation of the rotations (``gtsam.InitializePose3``), then translations."""
+    TREE = "tree"
+    """Composed along a spanning tree of the graph that prefers consecutive ids and well-conditioned edges."""
+    GUESS = "guess"
+    """The front-ends' own poses (each keyframe's ``T_world_cam``), the rest composed along the tree."""
     BEST = "best"
+    """Every start above; the lowest error wins."""
 
 
 class Factorization(enum.StrEnum):
@@ -85,10 +91,19 @@ class GraphConfig:
 class RefinementConfig:
     enabled: bool = doc(True, "Run batch refinement of the whole graph in a worker process.")
     initialization: Initialization = doc(
-        Initialization.ESTIMATE, "Background refinements: LM from the current estimate, chordal init, or best of both."
+        Initialization.ESTIMATE,
+        "Background refinements: LM from the current estimate, chordal, a spanning tree, the front-ends' guesses,"
+        " or best (all of them, the lowest error wins).",
     )
     final_initialization: Initialization = doc(
-        Initialization.ESTIMATE, "The refinement at shutdown: the same choice (best: try both, keep the lower error)."
+        Initialization.BEST, "The refinement at shutdown: the same choice (one start can end in a local minimum)."
+    )
+    large_loop_event: int = doc(
+        50,
+        "A background refinement after at least this many new loops tries every start (best); 0 never.",
+    )
+    starts_budget_s: float = doc(
+        120.0, "Seconds for the starts after the estimate's, together; a start cut at it keeps what it reached."
     )
     max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
     relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")

@@ -12,15 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
+import numpy as np
 
 from factors.builders import gaussian_noise, pose3_from_msg, robust_estimator
-from factors.records import RobustKernelKind
+from factors.records import FactorKind, RobustKernelKind
 from frontends.posegraph import PoseGraph, plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.config import Config, Initialization
 from msn_backend.errors import first_line
-from msn_backend.graph.refine import refine
+from msn_backend.graph.refine import Starts, refine
 
 Progress = Callable[[int, int], None]
 
@@ -100,11 +101,6 @@ def decoded_stream(batches: list[list[tuple[str, bytes]]]) -> list[list]:
     return [[schema.decode(raw, t) for t, raw in batch] for batch in batches]
 
 
-def odometry_initialization(path: Path, cfg: Config, key_of: Callable[[int], int]) -> gtsam.Values:
-    """Compose odometry along the streaming order (ignoring any vertex values in the file)."""
-    return odometry_values(read_pose_graph(path, cfg.graph.planar_lift_sigma), key_of)
-
-
 def odometry_values(graph: PoseGraph, key_of: Callable[[int], int]) -> gtsam.Values:
     """Poses composed along the streaming order's odometry; a chain starts at its vertex (identity without one)."""
     values = gtsam.Values()
@@ -117,6 +113,46 @@ def odometry_values(graph: PoseGraph, key_of: Callable[[int], int]) -> gtsam.Val
         else:
             T = values.atPose3(key_of(e.j)).compose(pose3_from_msg(e.T_i_j).inverse())
         values.insert(key_of(step.pose_id), T)
+    return values
+
+
+_PLANAR = [3, 4, 2]  # [x, y, theta] inside the lifted 6x6 [rx ry rz tx ty tz]
+
+
+def file_factors(graph: PoseGraph, key_of: Callable[[int], int]) -> gtsam.NonlinearFactorGraph:
+    """The file's own objective: its edges as Gaussian between factors, no kernel, no prior, no damping.
+
+    A planar file is scored in SE(2) (``Pose2`` factors with its 3x3 information), as the literature reports
+    it, not through the backend's lift to 3D. Score a ``gtsam.Values`` of Pose3 with :func:`file_error`.
+    """
+    g = gtsam.NonlinearFactorGraph()
+    for e in graph.edges:
+        T = pose3_from_msg(e.T_i_j)
+        if graph.planar:
+            cov = np.asarray(e.covariance)[np.ix_(_PLANAR, _PLANAR)]
+            z = gtsam.Pose2(T.x(), T.y(), T.rotation().yaw())
+            g.add(gtsam.BetweenFactorPose2(key_of(e.i), key_of(e.j), z, gtsam.noiseModel.Gaussian.Covariance(cov)))
+        else:
+            g.add(gtsam.BetweenFactorPose3(key_of(e.i), key_of(e.j), T, gaussian_noise(e.covariance)))
+    return g
+
+
+def file_error(factors: gtsam.NonlinearFactorGraph, graph: PoseGraph, values: gtsam.Values) -> float:
+    """0.5 x the sum of squared Mahalanobis residuals of the file's edges at ``values`` (GTSAM's error)."""
+    if not graph.planar:
+        return factors.error(values)
+    planar = gtsam.Values()
+    for k in values.keys():
+        T = values.atPose3(k)
+        planar.insert(k, gtsam.Pose2(T.x(), T.y(), T.rotation().yaw()))
+    return factors.error(planar)
+
+
+def vertex_values(graph: PoseGraph, key_of: Callable[[int], int]) -> gtsam.Values:
+    """The file's own vertices (the guess start of the batch solves; empty when the file has none)."""
+    values = gtsam.Values()
+    for i, T in graph.vertices.items():
+        values.insert(key_of(i), pose3_from_msg(T))
     return values
 
 
@@ -196,8 +232,13 @@ def run(
     baseline: bool = True,
     repeat: int = 1,
     clean: str | Path | None = None,
+    best_known: float | None = None,
 ) -> dict:
     """``repeat`` > 1 runs that many lockstep passes and reports the one with the median overhead ratio.
+
+    ``file_error`` is the estimate on the file's own factors (no kernels, no damping, planar files in SE(2)),
+    the figure the pose-graph literature reports; ``best_known`` (that figure's best known value) gives
+    ``best_error_ratio``. ``error_ratio`` is on the backend's own objective, over the best of every batch start.
 
     ``clean``: the outlier-free original of a spoiled file (``bench robust --write``). The estimate is then also
     scored on it: its error there over its own batch optimum, and the position RMSE against that optimum. Without
@@ -216,16 +257,26 @@ def run(
         passes.append(p)
 
     robot = backend.keys.robots[0]
+    key_of = lambda i: backend.keys.pose(robot, i)  # noqa: E731
     records = backend.core.records
     final_error = backend.core.measured_error()
-    odo = odometry_initialization(path, cfg, lambda i: backend.keys.pose(robot, i))
+    graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    odo = odometry_values(graph, key_of)
     rc = cfg.refinement
-    batch = {  # "odometry": LM from the composed odometry chain; "chordal": from gtsam.InitializePose3
-        "odometry": refine(records, odo, Initialization.ESTIMATE, rc.max_iterations, rc.relative_error_tol),
-        "chordal": refine(records, odo, Initialization.CHORDAL, rc.max_iterations, rc.relative_error_tol),
-    }
-    best_name = min((n for n in batch if batch[n].values is not None), key=lambda n: batch[n].final_error)
-    batch_error = batch[best_name].final_error
+    # Every start the backend's multi-start has, the file's vertices as the front-end's guesses; "odometry" is
+    # LM from the chain composed in streaming order (the estimate start of the backend's refine).
+    guesses = vertex_values(graph, key_of) if len(graph.vertices) == len(graph.pose_ids) else None
+    batch = refine(
+        records, odo, Initialization.BEST, rc.max_iterations, rc.relative_error_tol, Starts(records, guesses)
+    )
+    attempts = {("odometry" if n == Initialization.ESTIMATE.value else n): a for n, a in batch.attempts.items()}
+    batch_error = batch.final_error if batch.values is not None else float("nan")
+    best_name = "odometry" if batch.initialization == Initialization.ESTIMATE.value else batch.initialization
+    factors = file_factors(graph, key_of)
+    estimate = backend.core.estimate()
+    file_err = file_error(factors, graph, estimate)
+    loops_in_file = len(graph.edges) - (len(graph.pose_ids) - 1)
+    loops_kept = sum(1 for r in records if r.kind is FactorKind.LOOP)
 
     # The median pass: by overhead ratio with a baseline, else by total (upper median for even counts).
     order = sorted(range(repeat), key=lambda i: passes[i].ratio if baseline else passes[i].total_s)
@@ -236,8 +287,13 @@ def run(
         final_error=final_error,
         batch_error=batch_error,
         batch_init=best_name,
-        batch_attempts={n: next(iter(o.attempts.values()), o.error) for n, o in batch.items()},
+        batch_attempts=attempts,
         error_ratio=final_error / batch_error if batch_error > 0 else float("nan"),
+        file_error=file_err,
+        file_error_at_vertices=file_error(factors, graph, guesses) if guesses is not None else float("nan"),
+        loops_in_file=loops_in_file,
+        loops_kept=loops_kept,
+        final_starts=summary.get("final_attempts", {}),
         p50_update_ms=summary["p50_update_ms"],
         p99_update_ms=summary["p99_update_ms"],
         max_update_ms=summary["max_update_ms"],
@@ -266,6 +322,8 @@ def run(
         if repeat > 1:
             out["raw_isam2_runs_s"] = [p.raw_s for p in passes]
             out["overhead_ratio_runs"] = [p.ratio for p in passes]
+    if best_known is not None:
+        out.update(best_known_error=best_known, best_error_ratio=file_err / best_known)
     if clean is not None:
         from msn_backend.bench.robust import Scorer
 

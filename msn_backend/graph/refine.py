@@ -7,6 +7,7 @@ no pickle of GTSAM objects); the graph node polls for results and never waits on
 
 from __future__ import annotations
 
+import heapq
 import multiprocessing as mp
 import queue
 import signal
@@ -18,8 +19,8 @@ import gtsam
 import msgspec
 import numpy as np
 
-from factors.builders import graph_from_records, pose3_from_array, pose_rows
-from factors.records import FactorRecord
+from factors.builders import graph_from_records, pose3_from_array, pose3_from_msg, pose_rows
+from factors.records import FactorKind, FactorRecord, RobustKernelKind
 from msn_backend.config import Initialization, RefinementConfig
 from msn_backend.errors import first_line
 from msn_backend.loops import consistency
@@ -44,6 +45,10 @@ class RefineRequest(msgspec.Struct):
     consistency_limit: float = 22.46
     consistency_fence: float = 50.0
     consistency_budget_s: float = 120.0
+    guess_keys: list[int] = []
+    guesses: bytes = b""
+    """(N, 7) front-end poses for the guess start, in the order of ``guess_keys``."""
+    starts_budget_s: float = float("inf")
 
 
 class RefineReply(msgspec.Struct):
@@ -98,13 +103,136 @@ def chordal_initialization(graph: gtsam.NonlinearFactorGraph) -> gtsam.Values:
     return gtsam.InitializePose3.initialize(graph)
 
 
-def _lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, rel_tol: float):
+def _lm(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    max_iterations: int,
+    rel_tol: float,
+    deadline: float = float("inf"),
+) -> tuple[gtsam.Values, int, bool]:
+    """LM as ``optimize()`` runs it, an iteration at a time so that a start can be cut at ``deadline``.
+
+    Returns (values, iterations, cut): a cut start keeps what it reached, which is still a valid estimate.
+    """
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(rel_tol)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-    result = opt.optimize()
-    return result, opt.iterations()
+    error = opt.error()
+    while error > params.getErrorTol() and opt.iterations() < max_iterations:
+        opt.iterate()
+        new = opt.error()
+        converged = gtsam.checkConvergence(params, error, new) or not np.isfinite(new)
+        error = new
+        if converged:
+            break
+        if time.perf_counter() >= deadline:
+            return opt.values(), opt.iterations(), True
+    return opt.values(), opt.iterations(), False
+
+
+def _consecutive(a: int, b: int) -> bool:
+    """Keys of two keyframes next to each other in one robot's ids (the key scheme keeps ids in the low bits)."""
+    return abs(a - b) == 1
+
+
+def tree_values(records: list[FactorRecord], seeds: gtsam.Values, fallback: gtsam.Values) -> gtsam.Values:
+    """Poses composed along a spanning tree of the between factors, grown from the ``seeds`` (kept as they are).
+
+    The tree prefers edges between consecutive ids (a trajectory's own odometry, whatever order a file lists
+    it in), then the best-conditioned (smallest log-determinant of the covariance): it does not depend on the
+    streaming order, unlike the odometry the backend composed as keyframes arrived. Keys the tree does not
+    reach keep their ``fallback`` value.
+    """
+    edges: dict[int, list[tuple[tuple[int, float], int, gtsam.Pose3]]] = {}
+    for r in records:
+        if not r.is_between or r.kind is FactorKind.DAMPING:
+            continue
+        a, b = r.keys
+        sign, logdet = np.linalg.slogdet(np.asarray(r.covariance, dtype=float).reshape(6, 6))
+        cost = (0 if _consecutive(a, b) else 1, float(logdet) if sign > 0 else float("inf"))
+        T = pose3_from_msg(r.measurement)
+        edges.setdefault(a, []).append((cost, b, T))
+        edges.setdefault(b, []).append((cost, a, T.inverse()))
+    out = gtsam.Values()
+    heap: list[tuple[tuple[int, float], int, int, int, gtsam.Pose3]] = []
+    tie = 0  # unique: the heap never compares poses
+
+    def grow(key: int) -> None:
+        nonlocal tie
+        for cost, other, T in edges.get(key, ()):
+            if not out.exists(other):
+                heapq.heappush(heap, (cost, tie, key, other, T))
+                tie += 1
+
+    for k in seeds.keys():
+        out.insert(k, seeds.atPose3(k))
+    for k in seeds.keys():
+        grow(k)
+    while heap:
+        _, _, parent, key, T = heapq.heappop(heap)
+        if out.exists(key):
+            continue
+        out.insert(key, out.atPose3(parent).compose(T))
+        grow(key)
+    for k in fallback.keys():
+        if not out.exists(k):
+            out.insert(k, fallback.atPose3(k))
+    return out
+
+
+def tree_seeds(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
+    """The gauge of a tree start: the keys with priors, where ``initial`` has them (else its smallest key)."""
+    seeds = gtsam.Values()
+    for r in records:
+        if r.kind is FactorKind.PRIOR and initial.exists(r.keys[0]) and not seeds.exists(r.keys[0]):
+            seeds.insert(r.keys[0], initial.atPose3(r.keys[0]))
+    if seeds.size() == 0 and initial.size() > 0:
+        k = min(initial.keys())
+        seeds.insert(k, initial.atPose3(k))
+    return seeds
+
+
+@dataclass
+class Starts:
+    """What a multi-start refinement may begin from besides the estimate it is given."""
+
+    records: list[FactorRecord] | None = None
+    """The graph's records, for the spanning-tree start (none: no tree start)."""
+    guesses: gtsam.Values | None = None
+    """The front-ends' own poses (``T_world_cam`` of each keyframe), in the estimate's frame (none: no such start)."""
+    budget_s: float = float("inf")
+    """Seconds for the starts after the estimate's, together: a start cut at it is reported as such."""
+
+
+def _start_names(initialization: Initialization, starts: Starts) -> list[str]:
+    if initialization is not Initialization.BEST:
+        return [initialization.value]
+    names = [Initialization.ESTIMATE.value, Initialization.CHORDAL.value]
+    if starts.records is not None:
+        names.append(Initialization.TREE.value)
+    if starts.guesses is not None and starts.guesses.size() > 0:
+        names.append(Initialization.GUESS.value)
+    return names
+
+
+def _start_values(name: str, graph, initial: gtsam.Values, starts: Starts) -> gtsam.Values:
+    if name == Initialization.ESTIMATE.value:
+        return initial
+    if name == Initialization.CHORDAL.value:
+        if starts.records is None:
+            return chordal_initialization(graph)
+        # The relaxation of the Gaussian objective: InitializePose3 drops a robust factor's weight (a pose that
+        # only a kerneled loop reaches is indeterminate to it), so the loops count here at their full weight.
+        gaussian = [msgspec.structs.replace(r, kernel=RobustKernelKind.NONE, kernel_param=0.0) for r in starts.records]
+        return chordal_initialization(graph_from_records(gaussian))
+    if starts.records is None:
+        raise ValueError(f"the {name} start needs the graph's records")
+    if name == Initialization.TREE.value:
+        return tree_values(starts.records, tree_seeds(starts.records, initial), initial)
+    if starts.guesses is None:
+        raise ValueError("the guess start needs the front-ends' poses")
+    return tree_values(starts.records, starts.guesses, initial)
 
 
 def refine(
@@ -113,10 +241,15 @@ def refine(
     initialization: Initialization,
     max_iterations: int = 100,
     relative_error_tol: float = 1e-7,
+    starts: Starts | None = None,
 ) -> RefineOutcome:
-    """Batch LM over ``records``; with BEST, from the given estimate and from chordal init, keeping the lower."""
+    """Batch LM over ``records``; with BEST from every start (the tree over these records), keeping the lowest."""
     t0 = time.perf_counter()
-    out = refine_graph(graph_from_records(records), initial, initialization, max_iterations, relative_error_tol)
+    starts = starts or Starts()
+    if starts.records is None:
+        starts = Starts(records, starts.guesses, starts.budget_s)
+    graph = graph_from_records(records)
+    out = refine_graph(graph, initial, initialization, max_iterations, relative_error_tol, starts)
     out.duration_s = time.perf_counter() - t0
     return out
 
@@ -127,29 +260,38 @@ def refine_graph(
     initialization: Initialization,
     max_iterations: int = 100,
     relative_error_tol: float = 1e-7,
+    starts: Starts | None = None,
 ) -> RefineOutcome:
-    """:func:`refine` on a built graph (in the graph node: iSAM2's own factors, nothing rebuilt)."""
+    """:func:`refine` on a built graph (in the graph node: iSAM2's own factors, nothing rebuilt).
+
+    With BEST, LM runs from the estimate, from chordal initialization, from a spanning tree of the records and
+    from the front-ends' guesses, and the lowest error wins: iSAM2's estimate and any one start can sit in a
+    local minimum that another start avoids (sphere_bignoise: 3.76e6 from the file's vertices, 1.49e6 from
+    chordal). A start that fails is reported in ``attempts``; the ones after the first share ``budget_s``.
+    """
     t0 = time.perf_counter()
+    starts = starts or Starts()
     initial_error = graph.error(initial)
-    starts: list[str] = []
-    if initialization in (Initialization.ESTIMATE, Initialization.BEST):
-        starts.append(Initialization.ESTIMATE.value)
-    if initialization in (Initialization.CHORDAL, Initialization.BEST):
-        starts.append(Initialization.CHORDAL.value)
     best: tuple[float, gtsam.Values, str, int] | None = None
     attempts: dict[str, str] = {}
-    for name in starts:
+    deadline = float("inf")
+    for n, name in enumerate(_start_names(initialization, starts)):
+        if n == 1:
+            deadline = time.perf_counter() + starts.budget_s
+        if time.perf_counter() >= deadline:
+            attempts[name] = f"skipped: the starts' budget of {starts.budget_s:g} s is spent"
+            continue
         try:
-            start = initial if name == Initialization.ESTIMATE.value else chordal_initialization(graph)
-            result, iters = _lm(graph, start, max_iterations, relative_error_tol)
+            start = _start_values(name, graph, initial, starts)
+            result, iters, cut = _lm(graph, start, max_iterations, relative_error_tol, deadline)
             err = graph.error(result)
-        except RuntimeError as exc:
+        except (RuntimeError, ValueError) as exc:
             attempts[name] = f"failed: {first_line(exc)}"
             continue
         if not np.isfinite(err):
             attempts[name] = "failed: non-finite error"
             continue
-        attempts[name] = f"{err:.9g}"
+        attempts[name] = f"{err:.9g}" + (f" (cut at the budget after {iters} iterations)" if cut else "")
         if best is None or err < best[0]:
             best = (err, result, name, iters)
     if best is None:
@@ -267,9 +409,13 @@ def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
                 req.consistency_budget_s,
             )  # fmt: skip
         else:
+            guesses = None
+            if req.guess_keys:
+                guesses = arrays_to_values(req.guess_keys, np.frombuffer(req.guesses).reshape(-1, 7))
             out = refine(
-                req.records, initial, Initialization(req.initialization), req.max_iterations, req.relative_error_tol
-            )
+                req.records, initial, Initialization(req.initialization), req.max_iterations, req.relative_error_tol,
+                Starts(req.records, guesses, req.starts_budget_s),
+            )  # fmt: skip
         reply = reply_from_outcome(out, req.request_id)
         replies.put(_ENC.encode(reply))
 
@@ -332,6 +478,7 @@ class RefinementWorker:
         accepted: list[bool] = (),
         proposed: list[bool] = (),
         check: tuple[float, float, float, float] = (1.0, 22.46, 50.0, 120.0),
+        guesses: gtsam.Values | None = None,
     ) -> int:
         """A solve of ``records``; with ``candidates`` (loops), the consistency check over them instead, with
         ``check`` = (DCS phi, limit, fence, budget) of :func:`msn_backend.loops.consistency.check`."""
@@ -340,6 +487,7 @@ class RefinementWorker:
         if not self._proc.is_alive():
             raise RuntimeError(f"refinement worker died (exit code {self._proc.exitcode})")
         keys, poses = pose_rows(initial)
+        guess_keys, guess_poses = pose_rows(guesses) if guesses is not None else ([], np.zeros((0, 7)))
         req = RefineRequest(
             request_id=self._next_id,
             records=records,
@@ -355,6 +503,9 @@ class RefinementWorker:
             consistency_limit=check[1],
             consistency_fence=check[2],
             consistency_budget_s=check[3],
+            guess_keys=guess_keys,
+            guesses=guess_poses.tobytes(),
+            starts_budget_s=self.cfg.starts_budget_s,
         )
         self._requests.put(_ENC.encode(req))
         self.in_flight = self._next_id

@@ -1,0 +1,140 @@
+"""The multi-start refinement: every start reported, the lowest kept, a failing start never fatal."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.builders import pose_rows, prior_record
+from factors.covariance import isotropic
+from factors.records import FactorKind, FactorRecord
+from msn_backend.backend import Backend
+from msn_backend.bench import pgo
+from msn_backend.bench.pgo import encoded_stream, feed
+from msn_backend.config import Initialization
+from msn_backend.graph.refine import Starts, arrays_to_values, refine, tree_values
+from msn_backend.schema import Pose
+from tests.conftest import data_file
+
+SMALL_GRID = "posegraphs/smallGrid3D/smallGrid3D.g2o"
+
+
+def _between(rid: int, a: int, b: int, x: float, sigma: float, kind=FactorKind.ODOMETRY) -> FactorRecord:
+    cov = np.diag([sigma**2] * 6).ravel().tolist()
+    return FactorRecord(rid, kind, [a, b], Pose(t=[x, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]), cov)
+
+
+def _attempt_errors(attempts: dict[str, str]) -> dict[str, float]:
+    return {n: float(a.split()[0]) for n, a in attempts.items() if not a.startswith(("failed", "skipped"))}
+
+
+def _streamed(cfg, path: str) -> Backend:
+    cfg.refinement.enabled = False
+    backend = Backend.create(cfg, None, workers=False)
+    feed(backend, encoded_stream(data_file(path), cfg))
+    return backend
+
+
+def test_multi_start_keeps_the_lowest_error_and_reports_every_start(cfg):
+    backend = _streamed(cfg, SMALL_GRID)
+    records = backend.core.measured_records()
+    keys, rows = pose_rows(backend.core.estimate())
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(len(keys), 4))  # every rotation scrambled: LM from here ends in a poor local minimum
+    rows[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    scrambled = arrays_to_values(keys, rows)
+    guesses = backend.guesses(backend.core.estimate())
+    out = refine(records, scrambled, Initialization.BEST, 100, 1e-9, Starts(records, guesses))
+    errors = _attempt_errors(out.attempts)
+    assert set(out.attempts) == {"estimate", "chordal", "tree", "guess"}
+    assert out.final_error == pytest.approx(min(errors.values()), rel=1e-8)
+    assert out.initialization == min(errors, key=errors.get)
+    assert errors["estimate"] > 1.01 * out.final_error  # the start it was given lost: the multi-start mattered
+    alone = refine(records, scrambled, Initialization.ESTIMATE, 100, 1e-9)
+    assert alone.final_error == pytest.approx(errors["estimate"], rel=1e-6)
+
+
+def test_a_graph_whose_chordal_start_throws_still_refines():
+    """Chordal initialization throws on a component without a prior; LM (damped) does not need one."""
+    cov = isotropic(1e-6, 1e-6)
+    records = [prior_record(0, 0, Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]), cov)]
+    records += [_between(1, 0, 1, 1.0, 0.1), _between(2, 1, 2, 1.0, 0.1), _between(3, 10, 11, 1.0, 0.1)]
+    initial = gtsam.Values()
+    for k, x in [(0, 0.0), (1, 1.3), (2, 1.7), (10, 5.0), (11, 5.2)]:
+        initial.insert(k, gtsam.Pose3(gtsam.Rot3(), [x, 0.0, 0.0]))
+    out = refine(records, initial, Initialization.BEST, 100, 1e-9)
+    assert out.attempts["chordal"].startswith("failed")
+    assert out.values is not None and out.error == ""
+    assert out.final_error < 1e-6 < out.initial_error
+
+
+def test_the_tree_start_prefers_consecutive_ids_over_a_tighter_loop():
+    """A well-conditioned but wrong loop 0 -> 2 must not place pose 2; the odometry 0 -> 1 -> 2 does."""
+    records = [_between(0, 0, 1, 1.0, 0.5), _between(1, 1, 2, 1.0, 0.5), _between(2, 0, 2, 7.0, 0.01, FactorKind.LOOP)]
+    seeds = gtsam.Values()
+    seeds.insert(0, gtsam.Pose3())
+    values = tree_values(records, seeds, gtsam.Values())
+    assert values.atPose3(2).x() == pytest.approx(2.0)
+
+
+def _relabelled(tmp_path, seed: int = 0):
+    """smallGrid3D with its ids shuffled: poses are listed before their predecessors, nothing chains i -> i+1."""
+    lines = data_file(SMALL_GRID).read_text().splitlines()
+    ids = sorted({int(t) for line in lines if line.startswith("VERTEX") for t in line.split()[1:2]})
+    perm = dict(zip(ids, np.random.default_rng(seed).permutation(len(ids)).tolist(), strict=True))
+    out = []
+    for line in lines:
+        t = line.split()
+        if t and t[0].startswith("VERTEX"):
+            t[1] = str(perm[int(t[1])])
+        elif t and t[0].startswith("EDGE"):
+            t[1], t[2] = str(perm[int(t[1])]), str(perm[int(t[2])])
+        out.append(" ".join(t))
+    path = tmp_path / "shuffled.g2o"
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+def test_a_file_listing_poses_before_their_predecessors_refines_to_its_optimum(cfg, tmp_path):
+    path = _relabelled(tmp_path)
+    graph, initial = gtsam.readG2o(str(path), True)
+    graph.add(gtsam.PriorFactorPose3(0, initial.atPose3(0), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    best = min(
+        graph.error(gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize())
+        for start in (initial, gtsam.InitializePose3.initialize(graph))
+    )
+    result = pgo.run(path, cfg, baseline=False)
+    assert result["loops_kept"] == result["loops_in_file"]
+    assert result["file_error"] <= 1.001 * best
+    assert set(result["final_starts"]) == {"estimate", "chordal", "tree", "guess"}
+
+
+@pytest.mark.parametrize(("path", "is_3d"), [(SMALL_GRID, True), ("posegraphs/intel/intel.g2o", False)])
+def test_file_error_is_gtsams_error_on_the_file(path, is_3d):
+    """The figure the literature reports: GTSAM's own reading of the file, planar files in SE(2)."""
+    from frontends.posegraph import read_pose_graph
+
+    graph = read_pose_graph(data_file(path))
+    factors = pgo.file_factors(graph, lambda i: i)
+    values = pgo.vertex_values(graph, lambda i: i)
+    reference, vertices = gtsam.readG2o(str(data_file(path)), is_3d)
+    assert pgo.file_error(factors, graph, values) == pytest.approx(reference.error(vertices), rel=1e-9)
+
+
+def test_a_background_refinement_after_a_large_loop_event_tries_every_start(cfg):
+    cfg.loops.trust_frontend_loops = True  # a plain refinement: no loop waits for a consistency check
+    cfg.refinement.large_loop_event = 5
+    backend = Backend.create(cfg, None)
+    try:
+        backend.wait_ready()
+        feed(backend, encoded_stream(data_file(SMALL_GRID), cfg))
+        if backend._worker.busy:
+            backend._handle_reply(backend._worker.poll(timeout=None))
+        backend.stats.loops_since_refinement = 5
+        backend._start_refinement()
+        backend._handle_reply(backend._worker.poll(timeout=None))
+        last = [e for e in backend.events if e.kind.value == "refinement" and "batch_final_error" in e.details][-1]
+    finally:
+        backend.close()
+    assert {"estimate", "chordal", "tree", "guess"} <= set(last.details)
