@@ -258,7 +258,7 @@ def run(
 
     robot = backend.keys.robots[0]
     key_of = lambda i: backend.keys.pose(robot, i)  # noqa: E731
-    records = backend.core.records
+    records = backend.core.measured_records()  # the objective of final_error: no damping priors
     final_error = backend.core.measured_error()
     graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
     odo = odometry_values(graph, key_of)

@@ -254,6 +254,12 @@ def refine(
     return out
 
 
+SCREEN_TOL = 1e-3
+"""Relative tolerance of the starts after the first until one beats the best so far (then it runs to the full
+tolerance): LM's last steps before such a stop gain far less than 0.1 %, so a start it leaves above the best
+would not end below it by more than that, and on parking-garage the three extra starts cost about a third."""
+
+
 def refine_graph(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
@@ -267,7 +273,8 @@ def refine_graph(
     With BEST, LM runs from the estimate, from chordal initialization, from a spanning tree of the records and
     from the front-ends' guesses, and the lowest error wins: iSAM2's estimate and any one start can sit in a
     local minimum that another start avoids (sphere_bignoise: 3.76e6 from the file's vertices, 1.49e6 from
-    chordal). A start that fails is reported in ``attempts``; the ones after the first share ``budget_s``.
+    chordal). A start that fails is reported in ``attempts``; the ones after the first share ``budget_s`` and
+    are screened (:data:`SCREEN_TOL`).
     """
     t0 = time.perf_counter()
     starts = starts or Starts()
@@ -281,10 +288,15 @@ def refine_graph(
         if time.perf_counter() >= deadline:
             attempts[name] = f"skipped: the starts' budget of {starts.budget_s:g} s is spent"
             continue
+        screened = best is not None and relative_error_tol < SCREEN_TOL
         try:
             start = _start_values(name, graph, initial, starts)
-            result, iters, cut = _lm(graph, start, max_iterations, relative_error_tol, deadline)
+            tol = SCREEN_TOL if screened else relative_error_tol
+            result, iters, cut = _lm(graph, start, max_iterations, tol, deadline)
             err = graph.error(result)
+            if screened and not cut and np.isfinite(err) and err < best[0]:
+                result, more, cut = _lm(graph, result, max_iterations, relative_error_tol, deadline)  # the winner
+                iters, err, screened = iters + more, graph.error(result), False
         except (RuntimeError, ValueError) as exc:
             attempts[name] = f"failed: {first_line(exc)}"
             continue
@@ -292,6 +304,7 @@ def refine_graph(
             attempts[name] = "failed: non-finite error"
             continue
         attempts[name] = f"{err:.9g}" + (f" (cut at the budget after {iters} iterations)" if cut else "")
+        attempts[name] += f" (screened at {SCREEN_TOL:g})" if screened and not cut else ""
         if best is None or err < best[0]:
             best = (err, result, name, iters)
     if best is None:
