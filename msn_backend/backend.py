@@ -335,19 +335,13 @@ class Backend:
                 log.error("refinement worker failed: %s", exc)
             worker.kill()
         if final:
-            # Of the measured factors: damping priors never reach the final solve (LM damps by itself).
-            estimate = self.core.estimate()
-            starts = Starts(self.core.measured_records(), self.guesses(estimate), rc.starts_budget_s)
-            args = (rc.final_initialization, rc.max_iterations, rc.relative_error_tol, starts)
-            if rc.final_initialization is Initialization.BEST:
-                log.info("final refinement: %d poses, trying every start", estimate.size())
-            out = refine_graph(self.core.measured_graph(), estimate, *args)
-            if out.error and self.core.damping:
-                log.warning("final refinement without the damping priors failed (%s); with them", out.error)
-                out = refine_graph(self.core.factor_graph(), estimate, *args)
-            self.final_attempts = dict(out.attempts)
-            self._handle_reply(reply_from_outcome(out), final=True)
+            self._final_refinement()
+            version = self.core.version
             self._final_check()
+            if self.core.version != version:
+                # The check changed the loops: the graph it leaves is one no start has seen yet, and its own
+                # solution starts only from where the estimate was.
+                self._final_refinement()
         if worker is not None:
             worker.close(cancel=True)
         summary = self.summary()
@@ -361,6 +355,21 @@ class Backend:
         if self.journal is not None:
             self.journal.close()
         return summary
+
+    def _final_refinement(self) -> None:
+        """The refinement at shutdown, of the measured factors: damping priors never reach it (LM damps itself)."""
+        rc = self.cfg.refinement
+        estimate = self.core.estimate()
+        starts = Starts(self.core.measured_records(), self.guesses(estimate), rc.starts_budget_s)
+        args = (rc.final_initialization, rc.max_iterations, rc.relative_error_tol, starts)
+        if rc.final_initialization is Initialization.BEST:
+            log.info("final refinement: %d poses, trying every start", estimate.size())
+        out = refine_graph(self.core.measured_graph(), estimate, *args)
+        if out.error and self.core.damping:
+            log.warning("final refinement without the damping priors failed (%s); with them", out.error)
+            out = refine_graph(self.core.factor_graph(), estimate, *args)
+        self.final_attempts = dict(out.attempts)
+        self._handle_reply(reply_from_outcome(out), final=True)
 
     def abort(self) -> None:
         """Stop at once after a fatal error: no final refinement, no outputs; the journal keeps what it has

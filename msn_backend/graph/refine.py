@@ -103,6 +103,27 @@ def chordal_initialization(graph: gtsam.NonlinearFactorGraph) -> gtsam.Values:
     return gtsam.InitializePose3.initialize(graph)
 
 
+def isotropic_chordal(records: list[FactorRecord]) -> gtsam.Values:
+    """Chordal initialization of the records' geometry alone, every factor weighted alike.
+
+    ``InitializePose3`` weighs each rotation by its information and throws on graphs where that is close to
+    singular: on every 2D graph lifted to 3D (sigma 1e-4 out of the plane) and on the indoor graph of issue 20.
+    Unit weights still make a good start: on MIT, LM from it ends at 20.60 where the estimate, the file's
+    vertices, the odometry and LAGO all end at 385.12.
+    """
+    g = gtsam.NonlinearFactorGraph()
+    unit = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+    for r in records:
+        if r.kind is FactorKind.DAMPING:
+            continue
+        T = pose3_from_msg(r.measurement)
+        if r.is_between:
+            g.add(gtsam.BetweenFactorPose3(r.keys[0], r.keys[1], T, unit))
+        else:
+            g.add(gtsam.PriorFactorPose3(r.keys[0], T, unit))
+    return chordal_initialization(g)
+
+
 def _lm(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
@@ -216,23 +237,27 @@ def _start_names(initialization: Initialization, starts: Starts) -> list[str]:
     return names
 
 
-def _start_values(name: str, graph, initial: gtsam.Values, starts: Starts) -> gtsam.Values:
+def _start_values(name: str, graph, initial: gtsam.Values, starts: Starts) -> tuple[gtsam.Values, str]:
+    """The start's values, and a note on how they were made (empty: as named)."""
     if name == Initialization.ESTIMATE.value:
-        return initial
+        return initial, ""
     if name == Initialization.CHORDAL.value:
         if starts.records is None:
-            return chordal_initialization(graph)
+            return chordal_initialization(graph), ""
         # The relaxation of the Gaussian objective: InitializePose3 drops a robust factor's weight (a pose that
         # only a kerneled loop reaches is indeterminate to it), so the loops count here at their full weight.
         gaussian = [msgspec.structs.replace(r, kernel=RobustKernelKind.NONE, kernel_param=0.0) for r in starts.records]
-        return chordal_initialization(graph_from_records(gaussian))
+        try:
+            return chordal_initialization(graph_from_records(gaussian)), ""
+        except RuntimeError as exc:
+            return isotropic_chordal(starts.records), f" (unit weights: {first_line(exc)})"
     if starts.records is None:
         raise ValueError(f"the {name} start needs the graph's records")
     if name == Initialization.TREE.value:
-        return tree_values(starts.records, tree_seeds(starts.records, initial), initial)
+        return tree_values(starts.records, tree_seeds(starts.records, initial), initial), ""
     if starts.guesses is None:
         raise ValueError("the guess start needs the front-ends' poses")
-    return tree_values(starts.records, starts.guesses, initial)
+    return tree_values(starts.records, starts.guesses, initial), ""
 
 
 def refine(
@@ -290,7 +315,7 @@ def refine_graph(
             continue
         screened = best is not None and relative_error_tol < SCREEN_TOL
         try:
-            start = _start_values(name, graph, initial, starts)
+            start, note = _start_values(name, graph, initial, starts)
             tol = SCREEN_TOL if screened else relative_error_tol
             result, iters, cut = _lm(graph, start, max_iterations, tol, deadline)
             err = graph.error(result)
@@ -303,7 +328,7 @@ def refine_graph(
         if not np.isfinite(err):
             attempts[name] = "failed: non-finite error"
             continue
-        attempts[name] = f"{err:.9g}" + (f" (cut at the budget after {iters} iterations)" if cut else "")
+        attempts[name] = f"{err:.9g}{note}" + (f" (cut at the budget after {iters} iterations)" if cut else "")
         attempts[name] += f" (screened at {SCREEN_TOL:g})" if screened and not cut else ""
         if best is None or err < best[0]:
             best = (err, result, name, iters)

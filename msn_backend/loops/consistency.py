@@ -364,6 +364,15 @@ def check(
     if not proposals:
         raise ConsistencyError(f"no proposal could be solved: {attempts}")
     best = min(proposals, key=lambda p: p.cost)  # the first of equals: the live set
+    unanimous = [p for p in proposals if p.agreeing == len(candidates) and len(p.inliers) == len(candidates)]
+    if unanimous and t >= limit:
+        # Every loop in and every one agreeing with its own covariance leaves nothing to call an outlier. The
+        # cost would still trade the odometry's strain for loops, and where the all-loop solve sits in a poor
+        # local minimum that prices true loops out: MIT from the live estimate reaches 385.12 with all 20 loops
+        # agreeing (the optimum is 20.60), and 13 of them out cost less. Only with covariances the fence does
+        # not call overstated: loose ones let a bent map agree with everything.
+        best = min(unanimous, key=lambda p: p.cost)
+        attempts["unanimous"] = f"{best.name}: all {len(candidates)} loops in and agreeing"
     # Trials: a loop the layers let through that no proposal could agree with may close a drift alone (its
     # residual left out is its whole innovation, and DCS ignores it). Each goes in if the cost falls with it.
     trials = sorted((i for i in more if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]

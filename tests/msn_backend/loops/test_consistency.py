@@ -5,7 +5,9 @@ import numpy as np
 
 from factors.builders import between_record, msg_from_pose3, prior_record
 from factors.records import FactorKind
+from msn_backend.bench import pgo
 from msn_backend.loops import consistency
+from tests.conftest import data_file
 
 COV = np.diag([1e-4] * 3 + [1e-2] * 3)
 ODO_COV = np.diag([1e-8] * 3 + [1e-6] * 3)
@@ -55,3 +57,19 @@ def test_a_false_loop_the_live_graph_has_is_left_out_and_refused_true_ones_come_
     assert v.d2[5] > v.limit
     for k in range(60):
         assert v.values.atPose3(k).equals(gt[k], 1e-6)
+
+
+def test_a_clean_graph_keeps_every_loop_and_ends_below_the_basin_its_vertices_lead_to(cfg):
+    """MIT: the all-loop solve from the live estimate sits in a local minimum (385.12) where every loop agrees,
+    and the truncated cost priced 3 of its 20 true loops out (file error 1.1e7). LM from the file's vertices
+    ends in that basin too; the final refinement's chordal start (unit weights) leaves it."""
+    path = data_file("posegraphs/MIT/MIT.g2o")
+    graph, initial = gtsam.readG2o(str(path), False)
+    graph.add(gtsam.PriorFactorPose2(0, initial.atPose2(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    from_vertices = graph.error(gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize())
+    result = pgo.run(path, cfg, baseline=False)
+    assert result["loops_kept"] == result["loops_in_file"] == 20
+    assert result["file_error"] < 0.1 * from_vertices
+    assert result["file_error"] <= 1.001 * result["batch_error"]
