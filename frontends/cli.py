@@ -272,6 +272,11 @@ def _dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--end", type=int, help="stop before this frame (default: the last)")
 
 
+def _identity_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--secure", metavar="DIR", help="secure directory (msn-backend secure init): connect over TLS")
+    p.add_argument("--identity", metavar="NAME", help="with --secure: this robot's enrolled name")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msn-frontend", description="Front-ends for msn-backend.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -286,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--source", help="front-end id (default graph-<robot>; keep it to resume a stream)")
     g.add_argument("--rate", type=float, default=0.0, help="new poses per second (default: as fast as acked)")
     g.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
+    _identity_args(g)
     g.set_defaults(func=cmd_graph)
     s = sub.add_parser(
         "sim",
@@ -309,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--swap-loops", action="store_true", help="write random false loops from older to newer")
     s.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the backend and final ack")
     s.add_argument("--dry-run", action="store_true", help="only print the summary; do not connect")
+    _identity_args(s)
     s.set_defaults(func=cmd_sim)
     r = sub.add_parser("replay", help="play a recorded sequence into a running backend (tracking or reference poses)")
     _dataset_args(r)
@@ -319,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--descriptor", choices=["vlad", "salad"], help="send a place-recognition descriptor per keyframe")
     r.add_argument("--weights", help="checkpoint for --descriptor salad (dino_salad.ckpt); never downloaded")
     r.add_argument("--rate", type=float, default=0.0, help="frames per second (default: as fast as tracking goes)")
+    _identity_args(r)
     r.set_defaults(func=cmd_replay)
     d = sub.add_parser("dataset", help="open a recording (TUM, EuRoC, KITTI, ROS bag, Open3D, NeRF) and summarise it")
     _dataset_args(d)
@@ -339,10 +347,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from msn_backend.security import SecurityError
+    from msn_backend.wire import BackendUnreachable, use_identity
+
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "secure", None) or getattr(args, "identity", None):
+            use_identity(args.secure, args.identity)
         return args.func(args)
-    except PoseGraphError as exc:
+    except (PoseGraphError, SecurityError, BackendUnreachable) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
 

@@ -45,9 +45,11 @@ class BackendClient:
         first_seq: int = 0,
         connect_wait_s: float | None = None,
         on_ack: Callable[[int], None] | None = None,
+        identity=None,
     ):
         """``connect_wait_s``: how long to wait for a reachable backend at start (None: as long as it takes);
-        ``on_ack``: called with each new acknowledged seq (on Zenoh's thread: keep it short)."""
+        ``on_ack``: called with each new acknowledged seq (on Zenoh's thread: keep it short); ``identity``: a
+        :class:`msn_backend.security.Identity` to connect as (default: the environment's, else insecure)."""
         self.on_ack = on_ack
         self.robot = robot
         self.source = source or f"{robot}-frontend"
@@ -66,7 +68,7 @@ class BackendClient:
         self.refused: list[Event] = []
         """The backend's refusals of this client's messages, with their reasons (also logged as warnings)."""
         # client_config: client mode, multicast and gossip scouting off, only the given (loopback) endpoints.
-        self._session = open_client(connect, connect_wait_s)
+        self._session = open_client(connect, connect_wait_s, identity)
         self._token = self._session.liveliness().declare_token(self.keys.alive(robot, self.source))
         self._subs = [
             self._session.declare_subscriber(self.keys.out(robot, "ack"), self._on_ack),

@@ -173,6 +173,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         zenoh_file=args.zenoh_config,
         mapping=not args.no_mapping,
         rerun=args.rerun,
+        secure=args.secure,
     )
 
 
@@ -287,11 +288,32 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def identity_args(p: argparse.ArgumentParser) -> None:
+    """The client side of a secure setup (``msn-backend secure init``); also from MSN_SECURE_DIR/MSN_IDENTITY."""
+    p.add_argument("--secure", metavar="DIR", help="secure directory: connect over TLS as --identity")
+    p.add_argument("--identity", metavar="NAME", help="with --secure: the enrolled robot, viewer or mapping name")
+
+
 def _graph_source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", nargs="?", help="session directory")
     p.add_argument("--live", metavar="ENDPOINT", help="a running backend instead, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--prefix", default="msn", help="--live: the backend's key prefix")
     p.add_argument("--timeout-s", type=float, default=10.0, help="--live: how long to wait for a reply")
+    identity_args(p)
+
+
+def cmd_secure_init(args: argparse.Namespace) -> int:
+    from msn_backend.security import enrol
+
+    robots = [r for r in args.robots.split(",") if r]
+    d = enrol(args.dir, robots, args.viewer or [], args.host or ["localhost", "127.0.0.1"])
+    print(f"wrote {d}: a CA, the backend's and the mapping node's certificates, and for each of")
+    print(f"  robots {', '.join(robots)}" + (f" and viewers {', '.join(args.viewer)}" if args.viewer else ""))
+    print("  a certificate, a key and a password (keys and passwords readable by you only)")
+    print(f"serve:   msn-backend serve --secure {d} --run-dir runs/secure --listen tls/127.0.0.1:7447")
+    print(f"a robot: msn-frontend graph FILE --connect tls/127.0.0.1:7447 --secure {d} --identity {robots[0]}")
+    print("give each robot only its own NAME.pem, NAME.key, NAME.password and ca.pem; keep ca.key offline")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -324,6 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable; overrides config)")
     s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
     s.add_argument("--no-mapping", action="store_true", help="do not start the mapping node (pose graph only)")
+    s.add_argument("--secure", metavar="DIR", help="a directory of 'secure init': TLS only, enrolled clients only")
     s.add_argument("--rerun", metavar="DEST", help="stream the graph live to a .rrd file or a loopback viewer "
                    "(rerun+http://127.0.0.1:9876/proxy); never spawns one")  # fmt: skip
     s.set_defaults(func=cmd_serve)
@@ -333,7 +356,18 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--config", help="config preset (default configs/default.yaml)")
     mp.add_argument("--run-dir", help="where frozen submaps are offloaded and saved at exit")
     mp.add_argument("--parent-pid", type=int, help="stop when this process is gone (set by serve)")
+    identity_args(mp)
     mp.set_defaults(func=cmd_map)
+
+    sec = sub.add_parser("secure", help="enrol robots and viewers: certificates, credentials, access control")
+    ssub = sec.add_subparsers(dest="secure_command", required=True)
+    si = ssub.add_parser("init", help="write a new secure directory (CA, certificates, passwords)")
+    si.add_argument("dir", help="the directory to create")
+    si.add_argument("--robots", required=True, help="comma-separated robot names, e.g. r1,r2")
+    si.add_argument("--viewer", action="append", help="a read-only viewer (repeatable)")
+    si.add_argument("--host", action="append", help="a name or address the backend is reached at (repeatable; "
+                    "default localhost and 127.0.0.1)")  # fmt: skip
+    si.set_defaults(func=cmd_secure_init)
 
     i = sub.add_parser("inspect", help="report on a session directory or a live backend; .rrd and PNG output")
     _graph_source_args(i)
@@ -439,6 +473,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
+        if getattr(args, "identity", None) is not None or (getattr(args, "secure", None) and args.command != "serve"):
+            from msn_backend.wire import use_identity
+
+            use_identity(args.secure, args.identity)
         return args.func(args)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)

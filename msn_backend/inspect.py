@@ -154,7 +154,8 @@ def load_live(endpoint: str, prefix: str = "msn", timeout_s: float = 10.0) -> Gr
         # client_config: client mode on the given loopback endpoints, multicast and gossip scouting off
         session = zenoh.open(client_config([endpoint]))
     except zenoh.ZError as exc:
-        raise RuntimeError(f"cannot reach a backend at {endpoint}: {exc}") from None
+        reason = str(exc).split(" at /")[0].strip()  # without the Rust source path
+        raise RuntimeError(f"cannot reach a backend at {endpoint}: {reason}") from None
     try:
         snap = msgspec.msgpack.decode(get_one(session, keys.graph, timeout_s=timeout_s), type=Snapshot)
         state = json.loads(get_one(session, keys.state, timeout_s=timeout_s))

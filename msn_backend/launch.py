@@ -30,12 +30,15 @@ class BackendProcess:
         config: Path | None = None,
         mapping: bool = False,
         extra_args: list[str] | None = None,
+        secure: Path | None = None,
     ):
         """``mapping=False`` (pose-graph tests and benchmarks) starts no mapping node, so no torch process;
         ``extra_args`` go to ``serve`` as they are (e.g. ``["--rerun", "live.rrd"]``)."""
         self.run_dir, self.port, self.resume, self.config, self.mapping = run_dir, port, resume, config, mapping
         self.extra_args = list(extra_args or [])
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        if secure is not None:  # a directory of ``secure init``: TLS only (see msn_backend.security)
+            self.extra_args += ["--secure", str(secure)]
+        self.endpoint = f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
         run_dir = Path(run_dir)
         self.log = run_dir.parent / f"{run_dir.name}.serve-{port}-{time.time_ns()}.log"

@@ -30,6 +30,7 @@ from factors.keys import POSE_CHR, SUBMAP_CHR
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config
+from msn_backend.errors import first_line
 from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError, SubmapAnchors
 from msn_backend.storage.session import CONFIG
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
@@ -416,9 +417,27 @@ def mapping_endpoint(listen: list[str], connect: list[str]) -> str:
     for ep in listen or connect:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
-        if proto == "tcp" and port and port != "0":
-            return f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '[::]') else host}:{port}"
-    raise ValueError(f"no TCP endpoint with a fixed port to start the mapping node on (listen {listen})")
+        if proto in ("tcp", "tls") and port and port != "0":
+            return f"{proto}/{'127.0.0.1' if host in ('0.0.0.0', '[::]') else host}:{port}"
+    raise ValueError(f"no TCP or TLS endpoint with a fixed port to start the mapping node on (listen {listen})")
+
+
+def _router_config(cfg: Config, listen: list[str] | None, zenoh_file, secure) -> tuple[zenoh.Config, list[str]]:
+    """The router's Zenoh config and the endpoints it listens on. Secure: TLS only, from the enrolment
+    (``msn_backend.security``); a tcp/ endpoint of the config becomes the tls/ one on the same address."""
+    if secure is None:
+        log.warning(
+            "insecure mode: any client that reaches %s may write and read every robot's data "
+            "(msn-backend secure init makes a secure setup)",
+            ", ".join(listen or cfg.zenoh.listen),
+        )
+        return zenoh_config(cfg.zenoh, listen=listen, config_file=zenoh_file), list(listen or cfg.zenoh.listen)
+    if zenoh_file is not None:
+        raise ValueError("--secure makes the whole Zenoh config; leave out --zenoh-config")
+    from msn_backend import security
+
+    endpoints = list(listen or [ep.replace("tcp/", "tls/", 1) for ep in cfg.zenoh.listen])
+    return zenoh.Config.from_json5(json.dumps(security.server_config(secure, endpoints, cfg.zenoh.prefix))), endpoints
 
 
 def serve(
@@ -430,8 +449,10 @@ def serve(
     zenoh_file: str | Path | None = None,
     mapping: bool = True,
     rerun: str | None = None,
+    secure: str | Path | None = None,
 ) -> int:
-    """``rerun``: a ``.rrd`` path or a loopback viewer address to stream the graph to (see ``rerun_live``)."""
+    """``rerun``: a ``.rrd`` path or a loopback viewer address to stream the graph to (see ``rerun_live``).
+    ``secure``: a directory of ``msn-backend secure init``: TLS only, enrolled clients only."""
     if rerun is not None:  # imported only here: rerun costs half a second to import
         from msn_backend.viz.rerun_live import LiveRecording, parse_destination
 
@@ -439,12 +460,16 @@ def serve(
     # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
     # The session opens first, so a busy port leaves no half-made run directory behind.
     # Where the mapping node will connect, checked before anything opens (an ephemeral port cannot be reached).
-    endpoint = mapping_endpoint(listen or cfg.zenoh.listen, cfg.zenoh.connect) if mapping else None
-    zc = zenoh_config(cfg.zenoh, listen=listen, config_file=zenoh_file)
+    zc, endpoints = _router_config(cfg, listen, zenoh_file, secure)
+    endpoint = mapping_endpoint(endpoints, cfg.zenoh.connect) if mapping else None
+    if secure is not None and endpoint is not None:
+        from msn_backend.wire import use_identity
+
+        use_identity(secure, "mapping")  # the mapping node (a child) joins with its own identity
     try:
         session = zenoh.open(zc)
     except zenoh.ZError as exc:
-        raise RuntimeError(f"cannot open the Zenoh session on {listen or cfg.zenoh.listen}: {exc}") from None
+        raise RuntimeError(f"cannot open the Zenoh session on {', '.join(endpoints)}: {first_line(exc)}") from None
     try:
         backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
     except BaseException:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,25 +112,76 @@ def zenoh_config(
         cfg.insert_json5("scouting/gossip/enabled", json.dumps(zc.gossip_scouting))
     if mode or not config_file:  # a config file keeps its own mode unless told otherwise
         cfg.insert_json5("mode", json.dumps(mode or zc.mode))
-    lst = zc.listen if listen is None else listen
-    con = zc.connect if connect is None else connect
-    if lst or not config_file:
-        cfg.insert_json5("listen/endpoints", json.dumps(lst))
-    if con or not config_file:
-        cfg.insert_json5("connect/endpoints", json.dumps(con))
+    # A config file keeps its own endpoints (and TLS settings) unless told otherwise: replacing a tls/ endpoint
+    # with the section's default tcp/ one sent passwords in clear text.
+    if listen is not None or not config_file:
+        cfg.insert_json5("listen/endpoints", json.dumps(zc.listen if listen is None else listen))
+    if connect is not None or not config_file:
+        cfg.insert_json5("connect/endpoints", json.dumps(zc.connect if connect is None else connect))
     return cfg
 
 
-def client_config(connect: list[str]) -> zenoh.Config:
-    """A client session that connects to the given routers and never scouts."""
-    return zenoh_config(ZenohConfig(mode="client", listen=[], connect=list(connect)))
+SECURE_DIR_ENV, IDENTITY_ENV = "MSN_SECURE_DIR", "MSN_IDENTITY"
+"""Where a process (and the processes it starts) finds its identity: a secure directory and a name in it."""
+
+
+def identity_from_env():
+    """The identity :envvar:`MSN_SECURE_DIR` and :envvar:`MSN_IDENTITY` name, or None (the insecure mode)."""
+    directory, name = os.environ.get(SECURE_DIR_ENV), os.environ.get(IDENTITY_ENV)
+    if not directory:
+        return None
+    from msn_backend import security
+
+    if not name:
+        raise security.SecurityError(f"{SECURE_DIR_ENV} is set but {IDENTITY_ENV} is not: say who this client is")
+    return security.identity(directory, name)
+
+
+def use_identity(directory: str | Path | None, name: str | None) -> None:
+    """Make every client session of this process, and of the processes it starts, this identity."""
+    if directory is None:
+        if name is None:
+            return
+        if not os.environ.get(SECURE_DIR_ENV):
+            from msn_backend import security
+
+            raise security.SecurityError(f"--identity {name} needs --secure DIR (or {SECURE_DIR_ENV})")
+    else:
+        os.environ[SECURE_DIR_ENV] = str(directory)
+    if name is not None:
+        os.environ[IDENTITY_ENV] = name
+    identity_from_env()  # a missing file or a wrong certificate is one clear line now, not a timeout later
+
+
+def _insert(cfg: zenoh.Config, tree: dict, path: str = "") -> None:
+    for k, v in tree.items():
+        key = f"{path}/{k}" if path else k
+        if isinstance(v, dict):
+            _insert(cfg, v, key)
+        else:
+            cfg.insert_json5(key, json.dumps(v))
+
+
+def client_config(connect: list[str], identity=None) -> zenoh.Config:
+    """A client session that connects to the given routers and never scouts; with an identity (given, or from
+    the environment: :func:`use_identity`), over TLS with its certificate and credential."""
+    cfg = zenoh_config(ZenohConfig(mode="client", listen=[], connect=list(connect)))
+    ident = identity or identity_from_env()
+    if ident is not None:
+        from msn_backend import security
+
+        for ep in connect:
+            if not ep.startswith("tls/"):
+                raise security.SecurityError(f"{ep}: a secure client connects to tls/ endpoints only")
+        _insert(cfg, security.client_tls(ident))
+    return cfg
 
 
 class BackendUnreachable(RuntimeError):
     pass
 
 
-def open_client(connect: list[str], wait_s: float | None = None) -> zenoh.Session:
+def open_client(connect: list[str], wait_s: float | None = None, identity=None) -> zenoh.Session:
     """A client session (:func:`client_config`); while no router answers at ``connect`` (the backend is not up
     yet, or restarting), it retries, says so once, and gives up only after ``wait_s`` (None: never).
 
@@ -138,11 +190,12 @@ def open_client(connect: list[str], wait_s: float | None = None) -> zenoh.Sessio
     delay, said = 0.05, False
     while True:
         try:
-            return zenoh.open(client_config(connect))
+            return zenoh.open(client_config(connect, identity))
         except zenoh.ZError as exc:
             reason = str(exc).split(" at ")[0].strip()  # without the Rust source path
             if deadline is not None and time.monotonic() >= deadline:
-                raise BackendUnreachable(f"no backend reachable at {', '.join(connect)} ({reason})") from None
+                who = "" if (identity or identity_from_env()) is None else " (or it refused this identity)"
+                raise BackendUnreachable(f"no backend reachable at {', '.join(connect)}{who} ({reason})") from None
             if not said:
                 log.warning("no backend reachable at %s yet (%s); waiting for it", ", ".join(connect), reason)
                 said = True

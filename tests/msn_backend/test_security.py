@@ -1,0 +1,174 @@
+"""Enrolment, TLS and access control on loopback: real Zenoh sessions, certificates made here."""
+
+import json
+import shutil
+import stat
+import time
+
+import pytest
+import zenoh
+
+from frontends.client import BackendClient
+from frontends.posegraph import read_pose_graph, stream
+from msn_backend import security
+from msn_backend.launch import BackendProcess, free_port
+from msn_backend.security import SecurityError
+from msn_backend.wire import client_config
+from tests.conftest import data_file
+
+SETTLE_S = 0.5
+"""Time for a publication to cross the router (loopback)."""
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pki")
+    security.enrol(root / "sec", ["r1", "r2"], ["v1"])
+    security.enrol(root / "rogue", ["r1"])  # another CA, with its own "r1"
+    return root
+
+
+@pytest.fixture(scope="module")
+def router(pki):
+    """The backend's router, configured as ``serve --secure`` configures it; it answers state queries."""
+    port = free_port()
+    cfg = security.server_config(pki / "sec", [f"tls/127.0.0.1:{port}"])
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+    got: list[tuple[str, bytes]] = []
+    sub = session.declare_subscriber("msn/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+    q = session.declare_queryable("msn/backend/state", lambda query: query.reply(query.key_expr, b"{}"))
+    yield session, f"tls/127.0.0.1:{port}", got
+    q.undeclare()
+    sub.undeclare()
+    session.close()
+
+
+def _connect(endpoint: str, pki, *, sec="sec", name="r1", tls_overrides=None, auth=True):
+    """A client session as :func:`client_config` makes it, optionally broken in one place."""
+    ident = security.identity(pki / sec, name)
+    cfg = client_config([endpoint], ident)
+    cfg.insert_json5("connect/timeout_ms", "2000")
+    for key, value in (tls_overrides or {}).items():
+        cfg.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    if not auth:
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": None, "password": None}))
+    return zenoh.open(cfg)
+
+
+def test_enrolment_writes_private_keys_and_refuses_to_overwrite(pki):
+    d = pki / "sec"
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    for name in ["ca", "backend", "mapping", "r1", "r2", "v1"]:
+        assert stat.S_IMODE((d / f"{name}.key").stat().st_mode) == 0o600
+    assert stat.S_IMODE((d / "users.txt").stat().st_mode) == 0o600
+    assert security.roles(d) == {
+        "backend": security.Role.BACKEND, "mapping": security.Role.MAPPING, "r1": security.Role.ROBOT,
+        "r2": security.Role.ROBOT, "v1": security.Role.VIEWER,
+    }  # fmt: skip
+    with pytest.raises(SecurityError, match="already exists"):
+        security.enrol(d, ["r3"])
+    with pytest.raises(SecurityError, match="letters, digits"):
+        security.enrol(pki / "bad", ["r/1"])
+
+
+def test_a_wrong_or_missing_file_is_one_line_naming_it(pki, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(pki / "sec", broken)
+    with pytest.raises(SecurityError, match="no identity 'r9'"):
+        security.identity(broken, "r9")
+    shutil.copy(pki / "rogue" / "r1.pem", broken / "r1.pem")  # a certificate of another CA, with its own key
+    shutil.copy(pki / "rogue" / "r1.key", broken / "r1.key")
+    with pytest.raises(SecurityError, match="not signed by the CA"):
+        security.identity(broken, "r1")
+    shutil.copy(pki / "sec" / "r1.pem", broken / "r1.pem")  # the right certificate, the wrong key
+    with pytest.raises(SecurityError, match="does not belong"):
+        security.identity(broken, "r1")
+    (broken / "r2.password").unlink()
+    with pytest.raises(SecurityError, match="r2.password: password of 'r2' not found"):
+        security.identity(broken, "r2")
+    with pytest.raises(SecurityError, match="tls/ endpoints only"):
+        client_config(["tcp/127.0.0.1:7447"], security.identity(pki / "sec", "r1"))
+
+
+def _open_refused_client(how: str, endpoint: str, pki, tmp_path) -> zenoh.Session:
+    """A client that is not enrolled, one way or another (each one is a whole, valid client config)."""
+    rogue = pki / "rogue"
+    if how == "plain tcp":
+        cfg = client_config([endpoint.replace("tls/", "tcp/")])
+        cfg.insert_json5("connect/timeout_ms", "2000")
+        return zenoh.open(cfg)
+    if how == "rogue CA":
+        return _connect(endpoint, pki, tls_overrides={"root_ca_certificate": str(rogue / "ca.pem")})
+    if how == "no client certificate":
+        return _connect(endpoint, pki, tls_overrides={"connect_certificate": None, "connect_private_key": None})
+    if how == "rogue certificate":  # the rogue CA's "r1", trusting the real CA and with r1's real password
+        cert = {"connect_certificate": str(rogue / "r1.pem"), "connect_private_key": str(rogue / "r1.key")}
+        return _connect(endpoint, pki, tls_overrides=cert)
+    if how == "no credentials":
+        return _connect(endpoint, pki, auth=False)
+    wrong = tmp_path / "wrong"
+    shutil.copytree(pki / "sec", wrong)
+    (wrong / "r1.password").write_text("not-the-password")
+    return _connect(endpoint, pki, sec=str(wrong))
+
+
+@pytest.mark.parametrize(
+    "how",
+    ["plain tcp", "rogue CA", "no client certificate", "rogue certificate", "no credentials", "wrong password"],
+)
+def test_clients_that_are_not_enrolled_are_refused(router, pki, how, tmp_path):
+    _, endpoint, _ = router
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):  # refused, not a config the client got wrong
+        _open_refused_client(how, endpoint, pki, tmp_path).close()
+
+
+def test_a_robot_writes_only_its_own_inputs_and_nobody_forges_an_ack(router, pki):
+    session, endpoint, got = router
+    r1, r2 = _connect(endpoint, pki, name="r1"), _connect(endpoint, pki, name="r2")
+    try:
+        seen_by_r2: list[str] = []
+        sub = r2.declare_subscriber("msn/r2/out/ack", lambda s: seen_by_r2.append(s.payload.to_bytes().decode()))
+        time.sleep(SETTLE_S)
+        got.clear()
+        r1.put("msn/r1/in/keyframe", b"mine")
+        r1.put("msn/r2/in/keyframe", b"r2's")  # another robot's input
+        r1.put("msn/r2/out/ack", b"forged")  # an ack only the backend may send
+        time.sleep(SETTLE_S)
+        assert got == [("msn/r1/in/keyframe", b"mine")]
+        session.put("msn/r2/out/ack", b"backend")
+        time.sleep(SETTLE_S)
+        assert seen_by_r2 == ["backend"]
+        sub.undeclare()
+    finally:
+        r1.close()
+        r2.close()
+
+
+def test_a_viewer_may_query_but_not_write(router, pki):
+    session, endpoint, got = router
+    viewer = _connect(endpoint, pki, name="v1")
+    robot = _connect(endpoint, pki, name="r1")
+    try:
+        replies = [r for r in viewer.get("msn/backend/state", timeout=5.0) if r.ok is not None]
+        assert [r.ok.payload.to_bytes() for r in replies] == [b"{}"]
+        assert [r for r in robot.get("msn/backend/state", timeout=1.0) if r.ok is not None] == []
+        got.clear()
+        viewer.put("msn/r1/in/keyframe", b"viewer")
+        time.sleep(SETTLE_S)
+        assert got == []
+    finally:
+        viewer.close()
+        robot.close()
+
+
+def test_serve_secure_acknowledges_an_enrolled_robot_end_to_end(pki, tmp_path):
+    """The real service with its mapping node (joined with its own identity) and a real front-end client."""
+    graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
+    with BackendProcess(tmp_path / "run", free_port(), secure=pki / "sec", mapping=True) as backend:
+        ident = security.identity(pki / "sec", "r1")
+        with BackendClient([backend.endpoint], robot="r1", source="secure-test", identity=ident) as client:
+            for batch in stream(graph, robot="r1", source="secure-test"):
+                for msg in batch:
+                    client.send(msg)
+            assert client.wait_acked(timeout=60)
+        assert "insecure mode" not in backend.output()
