@@ -118,7 +118,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from msn_backend.bench import transport
 
-        result = transport.run(args.path, cfg, repeat=args.repeat)
+        result = transport.run(args.path, cfg, repeat=args.repeat, tls=args.tls)
     _print_report(result, args.json)
     return 0
 
@@ -446,6 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--reverse", action="store_true", help="robust: write every loop newer -> older")
     b.add_argument("--write", help="robust: also save the spoiled graph to this g2o file")
     b.add_argument("--clean", help="pgo: the outlier-free original of a spoiled file, to score the estimate on")
+    b.add_argument(
+        "--tls", action="store_true", help="transport: also through serve --secure (TLS + access control), same run"
+    )
     b.add_argument(
         "--best-known", type=float, help="pgo: the best known error of the file's own objective (best_error_ratio)"
     )

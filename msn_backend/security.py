@@ -258,8 +258,6 @@ def access_control(directory: str | Path, prefix: str = "msn") -> dict:
             own += [
                 _rule(f"{name}-query", ["query"], ["ingress"], queries),
                 _rule(f"{name}-reply", ["reply"], ["egress"], queries),
-                _rule(f"{name}-watch-sub", ["declare_subscriber"], ["ingress"], [f"{prefix}/*/out/**"]),
-                _rule(f"{name}-watch", ["put"], ["egress"], [f"{prefix}/*/out/**"]),
             ]
         elif role is Role.MAPPING:
             maps = [f"{prefix}/backend/render", f"{prefix}/backend/map"]

@@ -11,6 +11,7 @@ import numpy as np
 
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
+from msn_backend import security
 from msn_backend.backend import Backend
 from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.config import Config, dump_config
@@ -32,8 +33,16 @@ def _send(client: BackendClient, batches, sent_at: dict[int, float] | None, arri
 
 
 def _over_zenoh(
-    path: Path, cfg_file: Path, tmp: Path, robots: int, measure_latency: bool, closed_loop: bool = False, tag: str = ""
+    path: Path,
+    cfg_file: Path,
+    tmp: Path,
+    robots: int,
+    measure_latency: bool,
+    closed_loop: bool = False,
+    tag: str = "",
+    secure: Path | None = None,
 ) -> dict:
+    """``secure``: a directory of ``secure.enrol`` with robots robot0..: TLS, credentials and access control."""
     graph = read_pose_graph(path)
     plans = {f"robot{i}": list(stream(graph, robot=f"robot{i}", source=f"bench-{i}")) for i in range(robots)}
     n_msgs = sum(len(b) for batches in plans.values() for b in batches)
@@ -49,13 +58,14 @@ def _over_zenoh(
                 if arrived is not None:
                     arrived.set()
 
-    with BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file) as backend:
+    with BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file, secure=secure) as backend:
         clients = [
             BackendClient(
                 [backend.endpoint],
                 robot=r,
                 source=f"bench-{i}",
                 on_pose_update=on_update if (measure_latency and i == 0) else None,
+                identity=security.identity(secure, r) if secure is not None else None,
             )
             for i, r in enumerate(plans)
         ]
@@ -104,9 +114,13 @@ def _inproc_once(batches, cfg: Config, run_dir: Path) -> tuple[float, float]:
     return total, backend.close()["p99_update_ms"]
 
 
-def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
+def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False) -> dict:
     """``repeat`` > 1 alternates in-process and closed-loop passes and reports the median of each side: the
-    latency goal compares the two, and this machine's speed drifts between minutes."""
+    latency goal compares the two, and this machine's speed drifts between minutes.
+
+    ``tls``: the closed-loop and one-front-end passes again through ``serve --secure`` (TLS, client
+    certificates, credentials, access control; enrolled in a temporary directory), each right after its plain
+    tcp twin, and the ratios secure / plain of the same run."""
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
@@ -115,6 +129,8 @@ def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
     with tempfile.TemporaryDirectory(prefix="msn-bench-") as tmp:
         tmp = Path(tmp)
         batches = encoded_stream(path, cfg)
+        secure = security.enrol(tmp / "secure", ["robot0"]) if tls else None
+        secure_closed: list[dict] = []
         cfg_file = tmp / "config.yaml"
         cfg_file.write_text(dump_config(cfg))
         for i in range(repeat):
@@ -125,7 +141,12 @@ def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
             closed.append(
                 _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, closed_loop=True, tag=f"-closed-{i}")
             )
+            if secure is not None:
+                secure_closed.append(
+                    _over_zenoh(path, cfg_file, tmp, 1, True, closed_loop=True, tag=f"-tls-closed-{i}", secure=secure)
+                )
         one = _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True)
+        secure_one = _over_zenoh(path, cfg_file, tmp, 1, True, tag="-tls", secure=secure) if secure else None
         four = _over_zenoh(path, cfg_file, tmp, robots=4, measure_latency=False)
     med = float(np.median(inproc_total))
     out.update(
@@ -144,6 +165,16 @@ def run(path: str | Path, cfg: Config, repeat: int = 1) -> dict:
         overhead_ratio=one["total_s"] / med,
         repeat=repeat,
     )
+    if secure_one is not None:
+        p99 = float(np.median([c["e2e_p99_ms"] for c in secure_closed]))
+        out.update(
+            tls_e2e_p50_ms=float(np.median([c["e2e_p50_ms"] for c in secure_closed])),
+            tls_e2e_p99_ms=p99,
+            tls_msgs_per_s=secure_one["msgs_per_s"],
+            tls_total_s=secure_one["total_s"],
+            tls_e2e_p99_ratio=p99 / out["e2e_p99_ms"],
+            tls_msgs_per_s_ratio=secure_one["msgs_per_s"] / one["msgs_per_s"],
+        )
     if repeat > 1:
         out.update(
             inproc_p99_runs_ms=inproc_p99,

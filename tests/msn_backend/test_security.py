@@ -3,6 +3,8 @@
 import json
 import shutil
 import stat
+import subprocess
+import sys
 import time
 
 import pytest
@@ -10,9 +12,12 @@ import zenoh
 
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
-from msn_backend import security
+from msn_backend import schema, security
 from msn_backend.launch import BackendProcess, free_port
+from msn_backend.schema import Ack
 from msn_backend.security import SecurityError
+from msn_backend.storage.journal import MessageEntry, read_journal
+from msn_backend.storage.session import JOURNAL
 from msn_backend.wire import client_config
 from tests.conftest import data_file
 
@@ -144,6 +149,28 @@ def test_a_robot_writes_only_its_own_inputs_and_nobody_forges_an_ack(router, pki
         r2.close()
 
 
+def test_a_forged_ack_leaves_the_victims_outbox_as_it_was(router, pki):
+    """The same ack from the backend empties it: the one from another robot never arrives."""
+    session, endpoint, _ = router
+    victim = BackendClient([endpoint], robot="r1", source="victim", identity=security.identity(pki / "sec", "r1"))
+    forger = _connect(endpoint, pki, name="r2")
+    try:
+        time.sleep(SETTLE_S)
+        for batch in stream(read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")), "r1", "victim"):
+            for msg in batch:
+                victim.send(msg)
+        sent = victim.pending
+        ack = schema.encode(Ack(source="victim", seq=sent - 1))
+        forger.put("msn/r1/out/ack", ack)
+        time.sleep(SETTLE_S)
+        assert victim.pending == sent > 0
+        session.put("msn/r1/out/ack", ack)
+        assert victim.wait_acked(timeout=5.0) and victim.pending == 0
+    finally:
+        forger.close()
+        victim.close()
+
+
 def test_a_viewer_may_query_but_not_write(router, pki):
     session, endpoint, got = router
     viewer = _connect(endpoint, pki, name="v1")
@@ -161,14 +188,33 @@ def test_a_viewer_may_query_but_not_write(router, pki):
         robot.close()
 
 
-def test_serve_secure_acknowledges_an_enrolled_robot_end_to_end(pki, tmp_path):
-    """The real service with its mapping node (joined with its own identity) and a real front-end client."""
+def test_serve_secure_takes_the_enrolled_stream_whole_and_nothing_from_an_impostor(pki, tmp_path):
+    """The real service with its mapping node (joined with its own identity), real front-end clients, and the
+    viewer's ``inspect --live``. r2 sends keyframes as robot r1: nothing of it reaches the journal."""
     graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
-    with BackendProcess(tmp_path / "run", free_port(), secure=pki / "sec", mapping=True) as backend:
-        ident = security.identity(pki / "sec", "r1")
-        with BackendClient([backend.endpoint], robot="r1", source="secure-test", identity=ident) as client:
-            for batch in stream(graph, robot="r1", source="secure-test"):
+    run = tmp_path / "run"
+    with BackendProcess(run, free_port(), secure=pki / "sec", mapping=True) as backend:
+        impostor = BackendClient([backend.endpoint], robot="r1", source="impostor",
+                                 identity=security.identity(pki / "sec", "r2"))  # fmt: skip
+        with BackendClient([backend.endpoint], robot="r1", source="r1-fe",
+                           identity=security.identity(pki / "sec", "r1")) as client:  # fmt: skip
+            for batch in stream(graph, robot="r1", source="impostor"):
+                for msg in batch:
+                    impostor.send(msg)
+            for batch in stream(graph, robot="r1", source="r1-fe"):
                 for msg in batch:
                     client.send(msg)
             assert client.wait_acked(timeout=60)
+        assert not impostor.wait_acked(timeout=1.0) and impostor.pending > 0
+        impostor.close()
+        live = subprocess.run(
+            [sys.executable, "-m", "msn_backend.cli", "inspect", "--live", backend.endpoint, "--json",
+             "--secure", str(pki / "sec"), "--identity", "v1"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert live.returncode == 0, live.stderr
+        assert json.loads(live.stdout)["poses"] == len(graph.pose_ids)
         assert "insecure mode" not in backend.output()
+    journal = read_journal(run / JOURNAL)
+    sources = {schema.decode(e.data, e.message_type).source for e in journal.entries if isinstance(e, MessageEntry)}
+    assert sources == {"r1-fe"}
