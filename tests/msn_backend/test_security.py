@@ -1,6 +1,7 @@
 """Enrolment, TLS and access control on loopback: real Zenoh sessions, certificates made here."""
 
 import json
+import os
 import shutil
 import stat
 import subprocess
@@ -218,3 +219,24 @@ def test_serve_secure_takes_the_enrolled_stream_whole_and_nothing_from_an_impost
     journal = read_journal(run / JOURNAL)
     sources = {schema.decode(e.data, e.message_type).source for e in journal.entries if isinstance(e, MessageEntry)}
     assert sources == {"r1-fe"}
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--secure", "{sec}", "--identity", "nobody"], "no identity 'nobody' (enrolled: backend, mapping, r1"),
+        (["--identity", "r1"], "--identity r1 needs --secure DIR"),
+        (["--secure", "{rogue}", "--identity", "r2"], "no identity 'r2'"),
+    ],
+)
+def test_a_front_end_with_a_wrong_identity_says_so_in_one_line(pki, args, says):
+    argv = [a.format(sec=pki / "sec", rogue=pki / "rogue") for a in args]
+    path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
+    env = {k: v for k, v in os.environ.items() if k not in ("MSN_SECURE_DIR", "MSN_IDENTITY")}
+    out = subprocess.run(
+        [sys.executable, "-m", "frontends.cli", "graph", str(path), "--connect", "tls/127.0.0.1:1", *argv],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert out.returncode == 1
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], out.stderr

@@ -42,3 +42,13 @@ def test_inbound_kind():
     loop = RelativePose(**base, kind=RelativeKind.LOOP, from_id=0, to_id=1, T_from_to=None, covariance=[])
     assert inbound_kind(loop) == "loop"
     assert inbound_kind(LoopCandidate(**base, query_id=1, match_id=0, score=0.9)) == "loop"
+
+
+def test_a_zenoh_config_file_keeps_its_tls_endpoints_unless_listen_is_given():
+    """The file's tls/ endpoint used to be replaced by the default tcp/ one, sending passwords in clear text."""
+    path = REPO / "configs" / "zenoh" / "tls-example.json5"
+    kept = zenoh_config(Config().zenoh, config_file=path)
+    assert json.loads(kept.get_json("listen/endpoints")) == ["tls/192.0.2.10:7447"]
+    assert json.loads(kept.get_json("transport/link/tls/enable_mtls")) is True
+    told = zenoh_config(Config().zenoh, listen=["tls/127.0.0.1:7999"], config_file=path)
+    assert json.loads(told.get_json("listen/endpoints")) == ["tls/127.0.0.1:7999"]
