@@ -204,7 +204,13 @@ def identity(directory: str | Path, name: str) -> Identity:
         own.verify_directly_issued_by(ca_cert)
     except (ValueError, TypeError, Exception) as exc:  # noqa: BLE001 - InvalidSignature and friends
         raise SecurityError(f"{cert}: not signed by the CA in {ca} ({type(exc).__name__})") from None
-    return Identity(name, known[name], ca, cert, key, name, pw.read_text().strip())
+    password = pw.read_text().strip()
+    users = d / USERS
+    if users.is_file() and os.access(users, os.R_OK):  # the enrolment's own directory (a robot's copy lacks it)
+        enrolled = dict(line.split(":", 1) for line in users.read_text().splitlines() if ":" in line)
+        if enrolled.get(name) != password:
+            raise SecurityError(f"{pw}: not the password enrolled for {name!r} (in {users})")
+    return Identity(name, known[name], ca, cert, key, name, password)
 
 
 def client_tls(ident: Identity) -> dict:

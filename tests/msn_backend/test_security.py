@@ -89,6 +89,9 @@ def test_a_wrong_or_missing_file_is_one_line_naming_it(pki, tmp_path):
     shutil.copy(pki / "sec" / "r1.pem", broken / "r1.pem")  # the right certificate, the wrong key
     with pytest.raises(SecurityError, match="does not belong"):
         security.identity(broken, "r1")
+    (broken / "v1.password").write_text("guessed")
+    with pytest.raises(SecurityError, match="not the password enrolled for 'v1'"):
+        security.identity(broken, "v1")
     (broken / "r2.password").unlink()
     with pytest.raises(SecurityError, match="r2.password: password of 'r2' not found"):
         security.identity(broken, "r2")
@@ -112,8 +115,9 @@ def _open_refused_client(how: str, endpoint: str, pki, tmp_path) -> zenoh.Sessio
         return _connect(endpoint, pki, tls_overrides=cert)
     if how == "no credentials":
         return _connect(endpoint, pki, auth=False)
-    wrong = tmp_path / "wrong"
+    wrong = tmp_path / "wrong"  # a robot's copy: no users.txt, so only the backend can tell
     shutil.copytree(pki / "sec", wrong)
+    (wrong / "users.txt").unlink()
     (wrong / "r1.password").write_text("not-the-password")
     return _connect(endpoint, pki, sec=str(wrong))
 
