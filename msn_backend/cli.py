@@ -232,6 +232,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from msn_backend.export import ExportFormat, export
 
+    if ExportFormat(args.format) is ExportFormat.MCAP:
+        from msn_backend.ros2_export import export_mcap
+
+        view = _graph_view(args)
+        out = export_mcap(view, args.output or Path(view.run_dir or ".") / "session.mcap")
+        print(f"wrote {out['output']}: " + ", ".join(f"{t} {n}" for t, n in sorted(out["messages"].items())))
+        return 0
     text = export(_graph_view(args), ExportFormat(args.format), robot=args.robot)
     if args.output:
         Path(args.output).write_text(text)
@@ -384,8 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     x = sub.add_parser("export", help="export a session's graph (g2o) or trajectory (tum, kitti), or a dot graph")
     _graph_source_args(x)
-    x.add_argument("--format", choices=["g2o", "tum", "kitti", "dot"], required=True)
-    x.add_argument("--output", help="file to write (default: standard output)")
+    x.add_argument("--format", choices=["g2o", "tum", "kitti", "dot", "mcap"], required=True)
+    x.add_argument("--output", help="file to write (default: standard output; mcap: RUN_DIR/session.mcap)")
     x.add_argument("--robot", help="tum/kitti: which robot (default: the first)")
     x.set_defaults(func=cmd_export)
 

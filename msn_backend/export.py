@@ -24,6 +24,8 @@ class ExportFormat(enum.StrEnum):
     TUM = "tum"
     KITTI = "kitti"
     DOT = "dot"
+    MCAP = "mcap"
+    """ROS 2 MCAP (``msn_backend.ros2_export``): a file, not text."""
 
 
 def _num(v: float) -> str:

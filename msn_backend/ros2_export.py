@@ -1,0 +1,192 @@
+"""A session as ROS 2 MCAP: the optimized trajectory, map -> odom, loop closures, keyframe images, decisions.
+
+Written with ``rosbags`` (the ROS 2 Jazzy typestore, CDR, rosbag2's MCAP storage), so Foxglove, ``ros2 bag`` and
+the ``mcap`` library open it. The topics, per robot ``R`` (frame ids ``map``, ``R/odom``, ``R/base``):
+
+- ``/msn/R/pose`` ``geometry_msgs/msg/PoseStamped``: each keyframe's optimized pose, at its stamp;
+- ``/msn/R/path`` ``nav_msgs/msg/Path``: the whole optimized trajectory, once, at the last keyframe's stamp;
+- ``/tf`` ``tf2_msgs/msg/TFMessage``: ``map -> R/odom`` (optimized pose times the inverse of the front-end's own
+  ``T_world_cam``) and ``R/odom -> R/base`` (the front-end's pose), at each keyframe;
+- ``/msn/R/image/compressed`` ``sensor_msgs/msg/CompressedImage``: keyframe JPEGs, where the front-end sent them;
+- ``/msn/loops`` ``visualization_msgs/msg/MarkerArray``: accepted loops in green, refused ones in red, once;
+- ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray``: every loop decision and applied refinement.
+
+Adapter code (file system, ROS types); the session's journal is read for what the snapshot does not keep (the
+front-ends' poses and images).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from factors.builders import pose3_from_array
+from msn_backend import schema
+from msn_backend.inspect import GraphView
+from msn_backend.storage.journal import MessageEntry, read_journal
+from msn_backend.storage.session import JOURNAL
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+T = TYPESTORE.types
+PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
+IMAGE, MARKERS, DIAG = (
+    "sensor_msgs/msg/CompressedImage",
+    "visualization_msgs/msg/MarkerArray",
+    "diagnostic_msgs/msg/DiagnosticArray",
+)  # noqa: E501
+MAP_FRAME = "map"
+
+
+@dataclass
+class FrontendKeyframe:
+    """What only the journal keeps of a keyframe: the front-end's own pose and its image."""
+
+    T_world_cam: np.ndarray
+    """[x y z qx qy qz qw]"""
+    rgb: bytes | None
+
+
+def frontend_keyframes(run_dir: Path) -> dict[tuple[str, int], FrontendKeyframe]:
+    out: dict[tuple[str, int], FrontendKeyframe] = {}
+    for e in read_journal(Path(run_dir) / JOURNAL).entries:
+        if isinstance(e, MessageEntry) and e.message_type == "Keyframe":
+            kf = schema.decode(e.data, "Keyframe")
+            out[(kf.robot, kf.id)] = FrontendKeyframe(np.array([*kf.T_world_cam.t, *kf.T_world_cam.q]), kf.rgb)
+    return out
+
+
+def _stamp(ns: int):
+    return T["builtin_interfaces/msg/Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def _header(ns: int, frame: str):
+    return T["std_msgs/msg/Header"](stamp=_stamp(ns), frame_id=frame)
+
+
+def _pose(row: np.ndarray):
+    point = T["geometry_msgs/msg/Point"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
+    q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
+    return T["geometry_msgs/msg/Pose"](position=point, orientation=q)
+
+
+def _transform(ns: int, parent: str, child: str, row: np.ndarray):
+    tr = T["geometry_msgs/msg/Vector3"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
+    q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=_header(ns, parent),
+        child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](translation=tr, rotation=q),
+    )
+
+
+def _row(T_a_b) -> np.ndarray:
+    q = T_a_b.rotation().toQuaternion()
+    t = T_a_b.translation()
+    return np.array([t[0], t[1], t[2], q.x(), q.y(), q.z(), q.w()])
+
+
+def _marker(mid: int, ns: int, points: list[np.ndarray], accepted: bool):
+    m = T["visualization_msgs/msg/Marker"]
+    colour = T["std_msgs/msg/ColorRGBA"](r=0.0 if accepted else 1.0, g=1.0 if accepted else 0.0, b=0.0, a=1.0)
+    pts = [T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in points]
+    no_texture = T[IMAGE](header=_header(0, ""), format="", data=np.zeros(0, np.uint8))
+    no_mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
+    return m(
+        header=_header(ns, MAP_FRAME), ns="accepted" if accepted else "refused", id=mid, type=m.LINE_LIST,
+        action=m.ADD, pose=_pose(np.array([0, 0, 0, 0, 0, 0, 1.0])),
+        scale=T["geometry_msgs/msg/Vector3"](x=0.05, y=0.0, z=0.0), color=colour,
+        lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False, points=pts, colors=[],
+        texture_resource="", texture=no_texture, uv_coordinates=[], text="", mesh_resource="", mesh_file=no_mesh,
+        mesh_use_embedded_materials=False,
+    )  # fmt: skip
+
+
+def _status(level: int, name: str, message: str, values: dict):
+    kv = [T["diagnostic_msgs/msg/KeyValue"](key=str(k), value=str(v)) for k, v in values.items()]
+    return T["diagnostic_msgs/msg/DiagnosticStatus"](
+        level=level, name=name, message=message, hardware_id="msn-backend", values=kv
+    )
+
+
+def export_mcap(view: GraphView, output: str | Path) -> dict:
+    """Write ``output`` (one ``.mcap`` file) from a session directory's graph; returns what it holds."""
+    if view.run_dir is None:
+        raise ValueError("--format mcap reads the session's journal: give a run directory, not --live")
+    output = Path(output)
+    frontend = frontend_keyframes(view.run_dir)
+    counts: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="msn-mcap-") as tmp:
+        bag = Path(tmp) / "bag"
+        with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            conns: dict[str, object] = {}
+
+            def write(topic: str, msgtype: str, ns: int, msg) -> None:
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, msgtype, typestore=TYPESTORE)
+                w.write(conns[topic], int(ns), TYPESTORE.serialize_cdr(msg, msgtype))
+                counts[topic] = counts.get(topic, 0) + 1
+
+            last_ns = 0
+            for robot in view.snapshot.robots:
+                _, stamps, rows = view.trajectory(robot)
+                kfs = sorted(
+                    (k for k in view.snapshot.keyframes if k.robot == robot and k.key in view.row_of),
+                    key=lambda k: (k.stamp_ns, k.id),
+                )
+                poses = []
+                for kf, ns, row in zip(kfs, stamps, rows, strict=True):
+                    stamped = T[POSE](header=_header(ns, MAP_FRAME), pose=_pose(row))
+                    poses.append(stamped)
+                    write(f"/msn/{robot}/pose", POSE, ns, stamped)
+                    fe = frontend.get((robot, kf.id))
+                    if fe is not None:
+                        T_odom_base = pose3_from_array(fe.T_world_cam)
+                        T_map_odom = pose3_from_array(row).compose(T_odom_base.inverse())
+                        tf = [
+                            _transform(ns, MAP_FRAME, f"{robot}/odom", _row(T_map_odom)),
+                            _transform(ns, f"{robot}/odom", f"{robot}/base", fe.T_world_cam),
+                        ]
+                        write("/tf", TF, ns, T[TF](transforms=tf))
+                        if fe.rgb:
+                            img = T[IMAGE](
+                                header=_header(ns, f"{robot}/base"), format="jpeg",
+                                data=np.frombuffer(fe.rgb, dtype=np.uint8),
+                            )  # fmt: skip
+                            write(f"/msn/{robot}/image/compressed", IMAGE, ns, img)
+                if len(stamps):
+                    last_ns = max(last_ns, int(stamps[-1]))
+                    write(
+                        f"/msn/{robot}/path",
+                        PATH,
+                        stamps[-1],
+                        T[PATH](header=_header(stamps[-1], MAP_FRAME), poses=poses),
+                    )
+            key_of = {(k.robot, k.id): k.key for k in view.snapshot.keyframes}
+            markers, statuses = [], []
+            for n, lp in enumerate(view.snapshot.loops):
+                a = view.pose_row(key_of.get((lp.robot_from, lp.id_from), -1))
+                b = view.pose_row(key_of.get((lp.robot_to, lp.id_to), -1))
+                ok = lp.status == "accepted"
+                if a is not None and b is not None:
+                    markers.append(_marker(n, last_ns, [a, b], ok))
+                where = f"{lp.robot_from}/{lp.id_from} -> {lp.robot_to}/{lp.id_to}"
+                statuses.append(_status(0 if ok else 1, f"loop {lp.loop_id}", f"{lp.status} by {lp.layer}: {lp.reason}",
+                                        {"loop": where, "source": lp.source, **lp.numbers}))  # fmt: skip
+            for r in view.refinements or []:
+                statuses.append(_status(0, "refinement", f"applied ({r.initialization})",
+                                        {"batch_final_error": r.batch_final_error, "poses": r.poses,
+                                         "graph_version": r.graph_version}))  # fmt: skip
+            if markers:
+                write("/msn/loops", MARKERS, last_ns, T[MARKERS](markers=markers))
+            if statuses:
+                write("/diagnostics", DIAG, last_ns, T[DIAG](header=_header(last_ns, ""), status=statuses))
+        (mcap,) = bag.glob("*.mcap")
+        output.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(mcap), output)
+    return {"output": str(output), "messages": counts}
