@@ -183,6 +183,18 @@ def cmd_map(args: argparse.Namespace) -> int:
     return run_mapping_node(load_config(args.config), args.connect, args.run_dir, args.parent_pid)
 
 
+def cmd_ros2_bridge(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from msn_backend.ros2_bridge import run_bridge
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return run_bridge(args.connect, prefix=args.prefix, domain=args.domain, namespace=args.namespace, stop=stop)
+
+
 def _graph_view(args: argparse.Namespace):
     from msn_backend.inspect import load_live, load_run
 
@@ -365,6 +377,13 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--parent-pid", type=int, help="stop when this process is gone (set by serve)")
     identity_args(mp)
     mp.set_defaults(func=cmd_map)
+
+    rb = sub.add_parser("ros2-bridge", help="the backend's outputs as ROS 2 topics (rmw_zenoh's wire format)")
+    rb.add_argument("--connect", action="append", required=True, help="the backend's Zenoh endpoint (repeatable)")
+    rb.add_argument("--prefix", default="msn", help="the backend's key prefix")
+    rb.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
+    rb.add_argument("--namespace", default="/msn", help="topic namespace (default /msn)")
+    rb.set_defaults(func=cmd_ros2_bridge)
 
     sec = sub.add_parser("secure", help="enrol robots and viewers: certificates, credentials, access control")
     ssub = sec.add_subparsers(dest="secure_command", required=True)

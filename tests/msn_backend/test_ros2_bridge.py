@@ -1,0 +1,157 @@
+"""The ROS 2 bridge against the rmw_zenoh contract of ``shared/ROS2.md``.
+
+The live test's subscriber is written from that page alone: raw Zenoh, the key built by hand, the attachment and
+the CDR parsed here byte by byte (only the type hash comes from ``rosbags``, as the page says it must).
+"""
+
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from frontends.client import BackendClient
+from frontends.posegraph import read_pose_graph, stream
+from msn_backend import ros2_bridge as rb
+from msn_backend.launch import BackendProcess, free_port
+from msn_backend.wire import client_config
+from tests.conftest import data_file
+
+ENCAPSULATION = b"\x00\x01\x00\x00"
+
+
+def test_keys_and_tokens_follow_the_contract():
+    # The page's own example.
+    assert rb.topic_key(0, "/robot/pose", "geometry_msgs/msg/PoseStamped") == (
+        "0/robot/pose/geometry_msgs::msg::dds_::PoseStamped_/"
+        "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
+    )
+    assert rb.qos(10) == "::,10:,:,:,," and rb.qos(42) == "::,:,:,:,,"
+    assert rb.mangle("/msn/r1/path") == "%msn%r1%path" and rb.mangle("") == "%"
+    att = rb.attachment(7, 123, bytes(range(16)))
+    assert len(att) == 33 and struct.unpack_from("<qqB", att) == (7, 123, 16) and att[17:] == bytes(range(16))
+    with pytest.raises(ValueError):
+        rb.attachment(1, 1, b"short")
+    tok = rb.publisher_token(3, "abc", 0, 5, "/msn", "msn_backend", "/msn/r1/path", rb.PATH, 10)
+    parts = tok.split("/")
+    assert parts[:6] == ["@ros2_lv", "3", "abc", "0", "5", "MP"]
+    assert parts[6:10] == ["%", "%msn", "msn_backend", "%msn%r1%path"]
+    assert parts[10] == "nav_msgs::msg::dds_::Path_" and parts[11].startswith("RIHS01_") and parts[12] == rb.qos(10)
+
+
+@pytest.mark.parametrize("msgtype", [rb.PATH, rb.POSE, rb.TF])
+def test_every_type_round_trips_through_rosbags_cdr(msgtype):
+    row = np.array([1.0, 2.0, 3.0, 0.0, 0.0, np.sin(0.2), np.cos(0.2)])
+    msg = {
+        rb.PATH: rb.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
+        rb.POSE: rb.T[rb.POSE](header=rb._header(5, "map"), pose=rb._pose(row)),
+        rb.TF: rb.map_odom_msg(5, "r1", row, row),
+    }[msgtype]
+    raw = rb.TYPESTORE.serialize_cdr(msg, msgtype)
+    assert raw[:4] == ENCAPSULATION
+    assert rb.TYPESTORE.serialize_cdr(rb.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
+
+
+class _Cdr:
+    """Little-endian CDR, aligned from the byte after the encapsulation header."""
+
+    def __init__(self, raw: bytes):
+        assert raw[:4] == ENCAPSULATION
+        self.body, self.off = raw[4:], 0
+
+    def _take(self, fmt: str, size: int):
+        self.off = (self.off + size - 1) // size * size
+        (v,) = struct.unpack_from("<" + fmt, self.body, self.off)
+        self.off += size
+        return v
+
+    def u32(self) -> int:
+        return self._take("I", 4)
+
+    def i32(self) -> int:
+        return self._take("i", 4)
+
+    def f64(self) -> float:
+        return self._take("d", 8)
+
+    def string(self) -> str:
+        n = self.u32()
+        s = self.body[self.off : self.off + n - 1].decode()
+        self.off += n
+        return s
+
+    def header(self) -> tuple[int, str]:
+        sec, nsec = self.i32(), self.u32()
+        return sec * 10**9 + nsec, self.string()
+
+
+def parse_path(raw: bytes) -> list[tuple[int, list[float]]]:
+    c = _Cdr(raw)
+    c.header()
+    out = []
+    for _ in range(c.u32()):
+        stamp, _ = c.header()
+        out.append((stamp, [c.f64() for _ in range(7)]))
+    return out
+
+
+def parse_tf(raw: bytes) -> list[tuple[str, str]]:
+    c = _Cdr(raw)
+    out = []
+    for _ in range(c.u32()):
+        _, parent = c.header()
+        child = c.string()
+        [c.f64() for _ in range(7)]
+        out.append((parent, child))
+    return out
+
+
+def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
+    graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
+    n = len(graph.pose_ids)
+    path_key = f"0/msn/robot/path/nav_msgs::msg::dds_::Path_/{rb.TYPESTORE.hash_rihs01('nav_msgs/msg/Path')}"
+    tf_key = f"0/tf/tf2_msgs::msg::dds_::TFMessage_/{rb.TYPESTORE.hash_rihs01('tf2_msgs/msg/TFMessage')}"
+    paths: list[tuple[bytes, bytes]] = []
+    tfs: list[bytes] = []
+    done = threading.Event()
+
+    def on_path(s: zenoh.Sample) -> None:
+        paths.append((s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment is not None else b""))
+        if len(parse_path(paths[-1][0])) == n:
+            done.set()
+
+    with BackendProcess(tmp_path / "run", free_port()) as backend:
+        ros = zenoh.open(client_config([backend.endpoint]))  # the ROS side: a plain client of the router
+        bridge_session = zenoh.open(client_config([backend.endpoint]))
+        bridge = rb.Ros2Bridge(bridge_session)
+        try:
+            subs = [ros.declare_subscriber(path_key, on_path),
+                    ros.declare_subscriber(tf_key, lambda s: tfs.append(s.payload.to_bytes()))]  # fmt: skip
+            time.sleep(0.5)
+            with BackendClient([backend.endpoint], robot="robot", source="ros-test") as client:
+                for batch in stream(graph, robot="robot", source="ros-test"):
+                    for msg in batch:
+                        client.send(msg)
+                assert client.wait_acked(timeout=60)
+            assert done.wait(30), f"{len(paths)} paths, the last with {len(parse_path(paths[-1][0])) if paths else 0}"
+            tokens = [str(r.ok.key_expr) for r in ros.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
+            for s in subs:
+                s.undeclare()
+        finally:
+            bridge.close()
+            bridge_session.close()
+            ros.close()
+    heads = [struct.unpack_from("<qqB", att) for _, att in paths]
+    assert all(len(att) == 33 for _, att in paths) and {h[2] for h in heads} == {16}
+    assert [h[0] for h in heads] == sorted({h[0] for h in heads}) and all(h[1] > 0 for h in heads)
+    assert len({att[17:] for _, att in paths}) == 1  # one publisher, one GID
+    raw, _ = paths[-1]
+    poses = parse_path(raw)
+    assert [s for s, _ in poses] == sorted(s for s, _ in poses)
+    assert tfs and all(parse_tf(t) == [("map", "robot/odom")] for t in tfs)
+    node = [t for t in tokens if t.split("/")[5] == "NN"]
+    publishers = {t.split("/")[9] for t in tokens if t.split("/")[5] == "MP"}
+    assert len(node) == 1 and node[0].split("/")[-1] == "msn_backend"
+    assert publishers == {"%msn%robot%path", "%msn%robot%pose", "%tf"}
