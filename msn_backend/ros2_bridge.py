@@ -88,37 +88,37 @@ def publisher_token(
 # -- messages ----------------------------------------------------------------------------------------------
 
 
-def _stamp(ns: int):
+def ros_time(ns: int):
     return T["builtin_interfaces/msg/Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
-def _header(ns: int, frame: str):
-    return T["std_msgs/msg/Header"](stamp=_stamp(ns), frame_id=frame)
+def ros_header(ns: int, frame: str):
+    return T["std_msgs/msg/Header"](stamp=ros_time(ns), frame_id=frame)
 
 
-def _pose(row: np.ndarray):
+def ros_pose(row: np.ndarray):
     p = T["geometry_msgs/msg/Point"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
     q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
     return T["geometry_msgs/msg/Pose"](position=p, orientation=q)
 
 
-def _row(T_a_b) -> np.ndarray:
+def pose_row(T_a_b) -> np.ndarray:
     q, t = T_a_b.rotation().toQuaternion(), T_a_b.translation()
     return np.array([t[0], t[1], t[2], q.x(), q.y(), q.z(), q.w()])
 
 
 def path_msg(stamps_ns: list[int], rows: list[np.ndarray], frame: str = "map"):
-    poses = [T[POSE](header=_header(ns, frame), pose=_pose(r)) for ns, r in zip(stamps_ns, rows, strict=True)]
-    return T[PATH](header=_header(stamps_ns[-1] if stamps_ns else 0, frame), poses=poses)
+    poses = [T[POSE](header=ros_header(ns, frame), pose=ros_pose(r)) for ns, r in zip(stamps_ns, rows, strict=True)]
+    return T[PATH](header=ros_header(stamps_ns[-1] if stamps_ns else 0, frame), poses=poses)
 
 
 def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
     """``map -> robot/odom`` such that it composed with the front-end's ``odom -> base`` is the optimized pose."""
-    row = _row(pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse()))
+    row = pose_row(pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse()))
     tr = T["geometry_msgs/msg/Vector3"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
     q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
     tf = T["geometry_msgs/msg/TransformStamped"](
-        header=_header(stamp_ns, "map"),
+        header=ros_header(stamp_ns, "map"),
         child_frame_id=f"{robot}/odom",
         transform=T["geometry_msgs/msg/Transform"](translation=tr, rotation=q),
     )
@@ -227,7 +227,7 @@ class Ros2Bridge:
             odom = r.odom.get(newest)
         robot = update.robot
         self._publisher(self._topic(robot, "path"), PATH).put(path_msg(stamps, rows), stamps[-1] or None)
-        stamped = T[POSE](header=_header(stamps[-1], "map"), pose=_pose(rows[-1]))
+        stamped = T[POSE](header=ros_header(stamps[-1], "map"), pose=ros_pose(rows[-1]))
         self._publisher(self._topic(robot, "pose"), POSE).put(stamped, stamps[-1] or None)
         if odom is not None:
             self._publisher("/tf", TF).put(map_odom_msg(stamps[-1], robot, rows[-1], odom), stamps[-1] or None)

@@ -24,16 +24,14 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
 
 from factors.builders import pose3_from_array
 from msn_backend import schema
 from msn_backend.inspect import GraphView
+from msn_backend.ros2_bridge import TYPESTORE, T, pose_row, ros_header, ros_pose
 from msn_backend.storage.journal import MessageEntry, read_journal
 from msn_backend.storage.session import JOURNAL
 
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-T = TYPESTORE.types
 PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
 IMAGE, MARKERS, DIAG = (
     "sensor_msgs/msg/CompressedImage",
@@ -61,45 +59,25 @@ def frontend_keyframes(run_dir: Path) -> dict[tuple[str, int], FrontendKeyframe]
     return out
 
 
-def _stamp(ns: int):
-    return T["builtin_interfaces/msg/Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-
-
-def _header(ns: int, frame: str):
-    return T["std_msgs/msg/Header"](stamp=_stamp(ns), frame_id=frame)
-
-
-def _pose(row: np.ndarray):
-    point = T["geometry_msgs/msg/Point"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
-    q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
-    return T["geometry_msgs/msg/Pose"](position=point, orientation=q)
-
-
 def _transform(ns: int, parent: str, child: str, row: np.ndarray):
     tr = T["geometry_msgs/msg/Vector3"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
     q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
     return T["geometry_msgs/msg/TransformStamped"](
-        header=_header(ns, parent),
+        header=ros_header(ns, parent),
         child_frame_id=child,
         transform=T["geometry_msgs/msg/Transform"](translation=tr, rotation=q),
     )
-
-
-def _row(T_a_b) -> np.ndarray:
-    q = T_a_b.rotation().toQuaternion()
-    t = T_a_b.translation()
-    return np.array([t[0], t[1], t[2], q.x(), q.y(), q.z(), q.w()])
 
 
 def _marker(mid: int, ns: int, points: list[np.ndarray], accepted: bool):
     m = T["visualization_msgs/msg/Marker"]
     colour = T["std_msgs/msg/ColorRGBA"](r=0.0 if accepted else 1.0, g=1.0 if accepted else 0.0, b=0.0, a=1.0)
     pts = [T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in points]
-    no_texture = T[IMAGE](header=_header(0, ""), format="", data=np.zeros(0, np.uint8))
+    no_texture = T[IMAGE](header=ros_header(0, ""), format="", data=np.zeros(0, np.uint8))
     no_mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
     return m(
-        header=_header(ns, MAP_FRAME), ns="accepted" if accepted else "refused", id=mid, type=m.LINE_LIST,
-        action=m.ADD, pose=_pose(np.array([0, 0, 0, 0, 0, 0, 1.0])),
+        header=ros_header(ns, MAP_FRAME), ns="accepted" if accepted else "refused", id=mid, type=m.LINE_LIST,
+        action=m.ADD, pose=ros_pose(np.array([0, 0, 0, 0, 0, 0, 1.0])),
         scale=T["geometry_msgs/msg/Vector3"](x=0.05, y=0.0, z=0.0), color=colour,
         lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False, points=pts, colors=[],
         texture_resource="", texture=no_texture, uv_coordinates=[], text="", mesh_resource="", mesh_file=no_mesh,
@@ -141,7 +119,7 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                 )
                 poses = []
                 for kf, ns, row in zip(kfs, stamps, rows, strict=True):
-                    stamped = T[POSE](header=_header(ns, MAP_FRAME), pose=_pose(row))
+                    stamped = T[POSE](header=ros_header(ns, MAP_FRAME), pose=ros_pose(row))
                     poses.append(stamped)
                     write(f"/msn/{robot}/pose", POSE, ns, stamped)
                     fe = frontend.get((robot, kf.id))
@@ -149,13 +127,13 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                         T_odom_base = pose3_from_array(fe.T_world_cam)
                         T_map_odom = pose3_from_array(row).compose(T_odom_base.inverse())
                         tf = [
-                            _transform(ns, MAP_FRAME, f"{robot}/odom", _row(T_map_odom)),
+                            _transform(ns, MAP_FRAME, f"{robot}/odom", pose_row(T_map_odom)),
                             _transform(ns, f"{robot}/odom", f"{robot}/base", fe.T_world_cam),
                         ]
                         write("/tf", TF, ns, T[TF](transforms=tf))
                         if fe.rgb:
                             img = T[IMAGE](
-                                header=_header(ns, f"{robot}/base"), format="jpeg",
+                                header=ros_header(ns, f"{robot}/base"), format="jpeg",
                                 data=np.frombuffer(fe.rgb, dtype=np.uint8),
                             )  # fmt: skip
                             write(f"/msn/{robot}/image/compressed", IMAGE, ns, img)
@@ -165,7 +143,7 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                         f"/msn/{robot}/path",
                         PATH,
                         stamps[-1],
-                        T[PATH](header=_header(stamps[-1], MAP_FRAME), poses=poses),
+                        T[PATH](header=ros_header(stamps[-1], MAP_FRAME), poses=poses),
                     )
             key_of = {(k.robot, k.id): k.key for k in view.snapshot.keyframes}
             markers, statuses = [], []
@@ -185,7 +163,7 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
             if markers:
                 write("/msn/loops", MARKERS, last_ns, T[MARKERS](markers=markers))
             if statuses:
-                write("/diagnostics", DIAG, last_ns, T[DIAG](header=_header(last_ns, ""), status=statuses))
+                write("/diagnostics", DIAG, last_ns, T[DIAG](header=ros_header(last_ns, ""), status=statuses))
         (mcap,) = bag.glob("*.mcap")
         output.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(str(mcap), output)

@@ -46,7 +46,7 @@ def test_every_type_round_trips_through_rosbags_cdr(msgtype):
     row = np.array([1.0, 2.0, 3.0, 0.0, 0.0, np.sin(0.2), np.cos(0.2)])
     msg = {
         rb.PATH: rb.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
-        rb.POSE: rb.T[rb.POSE](header=rb._header(5, "map"), pose=rb._pose(row)),
+        rb.POSE: rb.T[rb.POSE](header=rb.ros_header(5, "map"), pose=rb.ros_pose(row)),
         rb.TF: rb.map_odom_msg(5, "r1", row, row),
     }[msgtype]
     raw = rb.TYPESTORE.serialize_cdr(msg, msgtype)
@@ -135,7 +135,11 @@ def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
                     for msg in batch:
                         client.send(msg)
                 assert client.wait_acked(timeout=60)
-            assert done.wait(30), f"{len(paths)} paths, the last with {len(parse_path(paths[-1][0])) if paths else 0}"
+            deadline = time.monotonic() + 30
+            while not (done.is_set() and tfs) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            last = len(parse_path(paths[-1][0])) if paths else 0
+            assert done.is_set() and tfs, f"{len(paths)} paths (the last with {last} of {n} poses), {len(tfs)} tf"
             tokens = [str(r.ok.key_expr) for r in ros.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
             for s in subs:
                 s.undeclare()
@@ -154,4 +158,4 @@ def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
     node = [t for t in tokens if t.split("/")[5] == "NN"]
     publishers = {t.split("/")[9] for t in tokens if t.split("/")[5] == "MP"}
     assert len(node) == 1 and node[0].split("/")[-1] == "msn_backend"
-    assert publishers == {"%msn%robot%path", "%msn%robot%pose", "%tf"}
+    assert publishers == {"%msn%robot%path", "%msn%robot%pose", "%tf"}, tokens
