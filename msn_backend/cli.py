@@ -118,7 +118,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from msn_backend.bench import transport
 
-        result = transport.run(args.path, cfg, repeat=args.repeat, tls=args.tls)
+        result = transport.run(args.path, cfg, repeat=args.repeat, tls=args.tls, ros2=args.ros2)
     _print_report(result, args.json)
     return 0
 
@@ -475,6 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--tls", action="store_true", help="transport: also through serve --secure (TLS + access control), same run"
     )
+    b.add_argument("--ros2", action="store_true", help="transport: also with a ROS 2 bridge following, same run")
     b.add_argument(
         "--best-known", type=float, help="pgo: the best known error of the file's own objective (best_error_ratio)"
     )

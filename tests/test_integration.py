@@ -80,12 +80,14 @@ def test_demo_runs_the_service_end_to_end(tmp_path):
 
 def test_bench_transport_json(tmp_path):
     path = data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o")
-    out = cli("bench", "transport", str(path), "--repeat", "2", "--tls", "--json")
+    out = cli("bench", "transport", str(path), "--repeat", "2", "--tls", "--ros2", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for key in [
         "tls_e2e_p99_ms",
         "tls_msgs_per_s",
         "tls_e2e_p99_ratio",
+        "ros2_e2e_p99_ms",
+        "ros2_e2e_p99_ratio",
         "e2e_p50_ms",
         "e2e_p99_ms",
         "msgs_per_s",

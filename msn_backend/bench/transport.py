@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -41,8 +44,10 @@ def _over_zenoh(
     closed_loop: bool = False,
     tag: str = "",
     secure: Path | None = None,
+    ros2: bool = False,
 ) -> dict:
-    """``secure``: a directory of ``secure.enrol`` with robots robot0..: TLS, credentials and access control."""
+    """``secure``: a directory of ``secure.enrol`` with robots robot0..: TLS, credentials and access control.
+    ``ros2``: a ``ros2-bridge`` process follows the backend meanwhile (it publishes every robot's path)."""
     graph = read_pose_graph(path)
     plans = {f"robot{i}": list(stream(graph, robot=f"robot{i}", source=f"bench-{i}")) for i in range(robots)}
     n_msgs = sum(len(b) for batches in plans.values() for b in batches)
@@ -58,7 +63,10 @@ def _over_zenoh(
                 if arrived is not None:
                     arrived.set()
 
-    with BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file, secure=secure) as backend:
+    with (
+        BackendProcess(tmp / f"run-{robots}{tag}", free_port(), config=cfg_file, secure=secure) as backend,
+        _bridge(backend.endpoint) if ros2 else contextlib.nullcontext(),
+    ):
         clients = [
             BackendClient(
                 [backend.endpoint],
@@ -104,6 +112,25 @@ def _over_zenoh(
     return out
 
 
+@contextlib.contextmanager
+def _bridge(endpoint: str):
+    """``msn-backend ros2-bridge`` as a child process, ready before the stream starts; ended by its PID."""
+    cmd = [sys.executable, "-m", "msn_backend.cli", "ros2-bridge", "--connect", endpoint]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        if "ros2 bridge ready" not in line:
+            raise RuntimeError(f"the ROS 2 bridge did not start: {line.strip()} {proc.stdout.read()[-2000:]}")
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def _inproc_once(batches, cfg: Config, run_dir: Path) -> tuple[float, float]:
     """(total_s, p99 update ms) of the in-process core over the stream, one update per pose."""
     backend = Backend.create(cfg, run_dir)
@@ -114,13 +141,14 @@ def _inproc_once(batches, cfg: Config, run_dir: Path) -> tuple[float, float]:
     return total, backend.close()["p99_update_ms"]
 
 
-def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False) -> dict:
+def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False, ros2: bool = False) -> dict:
     """``repeat`` > 1 alternates in-process and closed-loop passes and reports the median of each side: the
     latency goal compares the two, and this machine's speed drifts between minutes.
 
     ``tls``: the closed-loop and one-front-end passes again through ``serve --secure`` (TLS, client
     certificates, credentials, access control; enrolled in a temporary directory), each right after its plain
-    tcp twin, and the ratios secure / plain of the same run."""
+    tcp twin, and the ratios secure / plain of the same run. ``ros2``: the closed-loop pass again with a ROS 2
+    bridge process following the backend, right after its twin without one."""
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     path = Path(path)
@@ -131,6 +159,7 @@ def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False) -> di
         batches = encoded_stream(path, cfg)
         secure = security.enrol(tmp / "secure", ["robot0"]) if tls else None
         secure_closed: list[dict] = []
+        ros2_closed: list[dict] = []
         cfg_file = tmp / "config.yaml"
         cfg_file.write_text(dump_config(cfg))
         for i in range(repeat):
@@ -141,6 +170,10 @@ def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False) -> di
             closed.append(
                 _over_zenoh(path, cfg_file, tmp, robots=1, measure_latency=True, closed_loop=True, tag=f"-closed-{i}")
             )
+            if ros2:
+                ros2_closed.append(
+                    _over_zenoh(path, cfg_file, tmp, 1, True, closed_loop=True, tag=f"-ros2-closed-{i}", ros2=True)
+                )
             if secure is not None:
                 secure_closed.append(
                     _over_zenoh(path, cfg_file, tmp, 1, True, closed_loop=True, tag=f"-tls-closed-{i}", secure=secure)
@@ -165,6 +198,13 @@ def run(path: str | Path, cfg: Config, repeat: int = 1, tls: bool = False) -> di
         overhead_ratio=one["total_s"] / med,
         repeat=repeat,
     )
+    if ros2_closed:
+        p99 = float(np.median([c["e2e_p99_ms"] for c in ros2_closed]))
+        out.update(
+            ros2_e2e_p50_ms=float(np.median([c["e2e_p50_ms"] for c in ros2_closed])),
+            ros2_e2e_p99_ms=p99,
+            ros2_e2e_p99_ratio=p99 / out["e2e_p99_ms"],
+        )
     if secure_one is not None:
         p99 = float(np.median([c["e2e_p99_ms"] for c in secure_closed]))
         out.update(
