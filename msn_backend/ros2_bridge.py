@@ -2,7 +2,8 @@
 
 A Zenoh client of the backend's router. It follows the backend's ``PoseUpdate`` and the front-ends' keyframes, and
 publishes per robot ``R``, under the namespace (default ``/msn``):
-- ``<ns>/R/path`` ``nav_msgs/msg/Path``: the optimized keyframe trajectory, again whenever it moves;
+- ``<ns>/R/path`` ``nav_msgs/msg/Path``: the optimized keyframe trajectory, again when it moves (at most every
+  ``path_period_s``, and always its last state);
 - ``<ns>/R/pose`` ``geometry_msgs/msg/PoseStamped``: the newest keyframe;
 - ``/tf`` ``tf2_msgs/msg/TFMessage``: ``map -> R/odom``, the correction between the front-end's own pose and the
   optimized one (REP 105: odometry stays continuous, the backend moves ``odom`` in ``map``).
@@ -170,12 +171,20 @@ class Ros2Bridge:
         namespace: str = "/msn",
         node: str = "msn_backend",
         depth: int = 10,
+        path_period_s: float = 0.2,
     ):
+        """``path_period_s``: a robot's ``Path`` goes out at most this often (the newest state, also after the
+        last update): it holds the whole trajectory, and sent on every update it doubled the backend's closed-loop
+        p50 on sphere2500. Poses and TF go out at once."""
         self.session, self.domain, self.namespace, self.node, self.depth = session, domain, namespace, node, depth
+        self.path_period_s = path_period_s
+        self._dirty: set[str] = set()
+        self._last_path: dict[str, float] = {}
         self.zid = str(session.info.zid())
         self.nid = 0
         self._eid = 0
         self._lock = threading.Lock()
+        self._pub_lock = threading.Lock()
         self._robots: dict[str, _Robot] = {}
         self._pubs: dict[tuple[str, str], _Publisher] = {}
         self._node_token = session.liveliness().declare_token(node_token(domain, self.zid, self.nid, namespace, node))
@@ -185,16 +194,20 @@ class Ros2Bridge:
             session.declare_subscriber(keys.inbound_kind_all("keyframe"), self._on_keyframe),
         ]
         self.published = 0
+        self._stop = threading.Event()
+        self._paths = threading.Thread(target=self._path_loop, name="msn-ros2-paths", daemon=True)
+        self._paths.start()
 
     def next_entity(self) -> int:
         self._eid += 1
         return self._eid
 
     def _publisher(self, topic: str, msgtype: str) -> _Publisher:
-        pub = self._pubs.get((topic, msgtype))
-        if pub is None:
-            pub = self._pubs[(topic, msgtype)] = _Publisher(self, topic, msgtype)
-        return pub
+        with self._pub_lock:  # Zenoh's callback thread and the path thread both make publishers
+            pub = self._pubs.get((topic, msgtype))
+            if pub is None:
+                pub = self._pubs[(topic, msgtype)] = _Publisher(self, topic, msgtype)
+            return pub
 
     def _topic(self, robot: str, name: str) -> str:
         return f"{self.namespace.rstrip('/')}/{robot}/{name}"
@@ -216,26 +229,49 @@ class Ros2Bridge:
         except Exception:  # noqa: BLE001 - one bad sample must not stop the bridge
             log.exception("ROS 2 bridge: could not publish a pose update")
 
+    def _trajectory(self, robot: str) -> tuple[list[int], list[np.ndarray], np.ndarray | None]:
+        """(stamps, rows, the newest keyframe's front-end pose) by stamp; call with the lock held."""
+        r = self._robots[robot]
+        ids = sorted(r.poses, key=lambda i: (r.stamps.get(i, 0), i))
+        return [r.stamps.get(i, 0) for i in ids], [r.poses[i] for i in ids], r.odom.get(ids[-1])
+
     def publish(self, update: PoseUpdate) -> None:
-        with self._lock:
-            r = self._robots.setdefault(update.robot, _Robot())
-            r.poses.update(update.pose_of())
-            ids = sorted(r.poses, key=lambda i: (r.stamps.get(i, 0), i))
-            stamps = [r.stamps.get(i, 0) for i in ids]
-            rows = [r.poses[i] for i in ids]
-            newest = ids[-1]
-            odom = r.odom.get(newest)
         robot = update.robot
-        self._publisher(self._topic(robot, "path"), PATH).put(path_msg(stamps, rows), stamps[-1] or None)
+        with self._lock:
+            self._robots.setdefault(robot, _Robot()).poses.update(update.pose_of())
+            stamps, rows, odom = self._trajectory(robot)
+            self._dirty.add(robot)
         stamped = T[POSE](header=ros_header(stamps[-1], "map"), pose=ros_pose(rows[-1]))
         self._publisher(self._topic(robot, "pose"), POSE).put(stamped, stamps[-1] or None)
         if odom is not None:
             self._publisher("/tf", TF).put(map_odom_msg(stamps[-1], robot, rows[-1], odom), stamps[-1] or None)
         self.published += 1
 
+    def publish_paths(self, force: bool = False) -> None:
+        """The ``Path`` of every robot that moved, where its period has passed (``force``: all of them now)."""
+        now = time.monotonic()
+        with self._lock:
+            due = [r for r in self._dirty if force or now - self._last_path.get(r, -1e9) >= self.path_period_s]
+            out = [(r, *self._trajectory(r)[:2]) for r in due]
+            for r in due:
+                self._dirty.discard(r)
+                self._last_path[r] = now
+        for robot, stamps, rows in out:
+            self._publisher(self._topic(robot, "path"), PATH).put(path_msg(stamps, rows), stamps[-1] or None)
+
+    def _path_loop(self) -> None:
+        while not self._stop.wait(min(0.05, self.path_period_s)):
+            try:
+                self.publish_paths()
+            except Exception:  # noqa: BLE001 - the next period tries again
+                log.exception("ROS 2 bridge: could not publish a path")
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
+        self._stop.set()
+        self._paths.join(timeout=5)
+        self.publish_paths(force=True)
         for p in self._pubs.values():
             p.close()
         self._node_token.undeclare()
