@@ -278,7 +278,10 @@ def _identity_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import msn_backend
+
     p = argparse.ArgumentParser(prog="msn-frontend", description="Front-ends for msn-backend.")
+    p.add_argument("--version", action="version", version=f"msn-frontend {msn_backend.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("check", help="parse a g2o/TORO pose graph and summarize the message stream it makes")
     c.add_argument("path")

@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+import msn_backend
 from frontends.cli import progress_bar
 from msn_backend.config import ConfigError, load_config
 
@@ -338,6 +339,7 @@ def cmd_secure_init(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msn-backend", description="SLAM backend: one iSAM2 graph fed over Zenoh.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--version", action="version", version=f"msn-backend {msn_backend.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser(

@@ -277,7 +277,11 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Con
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load a preset; keys it leaves out keep their documented defaults."""
+    """Load a preset; keys it leaves out keep their documented defaults. Without a path: the repository's
+    ``configs/default.yaml``, or, installed without the repository (``pip install .``), the same defaults from
+    the dataclasses (a test keeps the two equal)."""
+    if path is None and not DEFAULT_CONFIG_PATH.is_file():
+        return Config()
     path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")

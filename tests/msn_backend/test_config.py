@@ -88,3 +88,27 @@ def test_serve_resume_runs_under_the_sessions_own_config(tmp_path):
     resumed = serve_config(None, tmp_path / "run", resume=True)
     assert resumed.loops.mahalanobis_p == 0.5 and not resumed.refinement.enabled
     assert serve_config(None, tmp_path / "run", resume=False).loops.mahalanobis_p == load_config().loops.mahalanobis_p
+
+
+def test_installed_without_the_repository_the_defaults_come_from_the_dataclasses(monkeypatch, tmp_path):
+    """``pip install .`` leaves configs/ behind: serve must still start with the documented defaults."""
+    from msn_backend import config as config_module
+
+    monkeypatch.setattr(config_module, "DEFAULT_CONFIG_PATH", tmp_path / "absent" / "default.yaml")
+    assert config_module.load_config() == Config()
+    with pytest.raises(ConfigError, match="config file not found"):
+        config_module.load_config(tmp_path / "typo.yaml")  # a path the user gave must exist
+
+
+def test_the_package_exports_the_backend_and_its_version():
+    import subprocess
+    import sys
+
+    import msn_backend
+    from msn_backend import Backend, load_config
+    from msn_backend.backend import Backend as Direct
+
+    assert Backend is Direct and load_config().graph == Config().graph
+    for tool in ("msn_backend.cli", "frontends.cli"):
+        out = subprocess.run([sys.executable, "-m", tool, "--version"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and out.stdout.strip().endswith(msn_backend.__version__), out
