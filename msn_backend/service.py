@@ -470,6 +470,8 @@ def serve(
         session = zenoh.open(zc)
     except zenoh.ZError as exc:
         raise RuntimeError(f"cannot open the Zenoh session on {', '.join(endpoints)}: {first_line(exc)}") from None
+    mode = "TLS, enrolled clients only" if secure is not None else "insecure"
+    print(f"msn-backend listening on {', '.join(endpoints) or 'no endpoint'} ({mode})", flush=True)
     try:
         backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
     except BaseException:

@@ -220,6 +220,7 @@ def test_serve_secure_takes_the_enrolled_stream_whole_and_nothing_from_an_impost
         assert live.returncode == 0, live.stderr
         assert json.loads(live.stdout)["poses"] == len(graph.pose_ids)
         assert "insecure mode" not in backend.output()
+        assert f"msn-backend listening on {backend.endpoint} (TLS, enrolled clients only)" in backend.output()
     journal = read_journal(run / JOURNAL)
     sources = {schema.decode(e.data, e.message_type).source for e in journal.entries if isinstance(e, MessageEntry)}
     assert sources == {"r1-fe"}
