@@ -97,6 +97,18 @@ class GraphView:
     def describe(self, key: int) -> str:
         return self.scheme.describe(key)
 
+    def keyframe_messages(self) -> list[schema.Keyframe]:
+        """The journal's Keyframe messages: the front-ends' own poses and images, which the snapshot does not
+        keep. None without a run directory (a live view)."""
+        if self.run_dir is None:
+            return []
+        entries = read_journal(SessionDir.open(self.run_dir).journal_path).entries
+        return [
+            schema.decode(e.data, "Keyframe")
+            for e in entries
+            if isinstance(e, MessageEntry) and e.message_type == "Keyframe"
+        ]
+
     def pose_row(self, key: int) -> np.ndarray | None:
         i = self.row_of.get(key)
         return None if i is None else self.poses[i]

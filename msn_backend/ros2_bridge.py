@@ -113,17 +113,26 @@ def path_msg(stamps_ns: list[int], rows: list[np.ndarray], frame: str = "map"):
     return T[PATH](header=ros_header(stamps_ns[-1] if stamps_ns else 0, frame), poses=poses)
 
 
-def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
-    """``map -> robot/odom`` such that it composed with the front-end's ``odom -> base`` is the optimized pose."""
-    row = pose_row(pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse()))
+def transform_msg(stamp_ns: int, parent: str, child: str, row: np.ndarray):
+    """``geometry_msgs/msg/TransformStamped`` of ``T_parent_child`` given as [x y z qx qy qz qw]."""
     tr = T["geometry_msgs/msg/Vector3"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
     q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
-    tf = T["geometry_msgs/msg/TransformStamped"](
-        header=ros_header(stamp_ns, "map"),
-        child_frame_id=f"{robot}/odom",
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=ros_header(stamp_ns, parent),
+        child_frame_id=child,
         transform=T["geometry_msgs/msg/Transform"](translation=tr, rotation=q),
     )
-    return T[TF](transforms=[tf])
+
+
+def map_odom_transform(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
+    """``map -> robot/odom`` such that it composed with the front-end's ``odom -> base`` is the optimized pose."""
+    T_map_odom = pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse())
+    return transform_msg(stamp_ns, "map", f"{robot}/odom", pose_row(T_map_odom))
+
+
+def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
+    """:func:`map_odom_transform` as the ``tf2_msgs/msg/TFMessage`` that ``/tf`` carries."""
+    return T[TF](transforms=[map_odom_transform(stamp_ns, robot, T_map_base, T_odom_base)])
 
 
 # -- the bridge --------------------------------------------------------------------------------------------

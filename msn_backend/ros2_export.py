@@ -19,18 +19,13 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from factors.builders import pose3_from_array
-from msn_backend import schema
 from msn_backend.inspect import GraphView
-from msn_backend.ros2_bridge import TYPESTORE, T, pose_row, ros_header, ros_pose
-from msn_backend.storage.journal import MessageEntry, read_journal
-from msn_backend.storage.session import JOURNAL
+from msn_backend.ros2_bridge import TYPESTORE, T, map_odom_transform, ros_header, ros_pose, transform_msg
 
 PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
 IMAGE, MARKERS, DIAG = (
@@ -39,34 +34,6 @@ IMAGE, MARKERS, DIAG = (
     "diagnostic_msgs/msg/DiagnosticArray",
 )  # noqa: E501
 MAP_FRAME = "map"
-
-
-@dataclass
-class FrontendKeyframe:
-    """What only the journal keeps of a keyframe: the front-end's own pose and its image."""
-
-    T_world_cam: np.ndarray
-    """[x y z qx qy qz qw]"""
-    rgb: bytes | None
-
-
-def frontend_keyframes(run_dir: Path) -> dict[tuple[str, int], FrontendKeyframe]:
-    out: dict[tuple[str, int], FrontendKeyframe] = {}
-    for e in read_journal(Path(run_dir) / JOURNAL).entries:
-        if isinstance(e, MessageEntry) and e.message_type == "Keyframe":
-            kf = schema.decode(e.data, "Keyframe")
-            out[(kf.robot, kf.id)] = FrontendKeyframe(np.array([*kf.T_world_cam.t, *kf.T_world_cam.q]), kf.rgb)
-    return out
-
-
-def _transform(ns: int, parent: str, child: str, row: np.ndarray):
-    tr = T["geometry_msgs/msg/Vector3"](x=float(row[0]), y=float(row[1]), z=float(row[2]))
-    q = T["geometry_msgs/msg/Quaternion"](x=float(row[3]), y=float(row[4]), z=float(row[5]), w=float(row[6]))
-    return T["geometry_msgs/msg/TransformStamped"](
-        header=ros_header(ns, parent),
-        child_frame_id=child,
-        transform=T["geometry_msgs/msg/Transform"](translation=tr, rotation=q),
-    )
 
 
 def _marker(mid: int, ns: int, points: list[np.ndarray], accepted: bool):
@@ -97,7 +64,7 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
     if view.run_dir is None:
         raise ValueError("--format mcap reads the session's journal: give a run directory, not --live")
     output = Path(output)
-    frontend = frontend_keyframes(view.run_dir)
+    frontend = {(kf.robot, kf.id): kf for kf in view.keyframe_messages()}  # the front-ends' poses and images
     counts: dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="msn-mcap-") as tmp:
         bag = Path(tmp) / "bag"
@@ -124,11 +91,10 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                     write(f"/msn/{robot}/pose", POSE, ns, stamped)
                     fe = frontend.get((robot, kf.id))
                     if fe is not None:
-                        T_odom_base = pose3_from_array(fe.T_world_cam)
-                        T_map_odom = pose3_from_array(row).compose(T_odom_base.inverse())
+                        T_odom_base = np.array([*fe.T_world_cam.t, *fe.T_world_cam.q])
                         tf = [
-                            _transform(ns, MAP_FRAME, f"{robot}/odom", pose_row(T_map_odom)),
-                            _transform(ns, f"{robot}/odom", f"{robot}/base", fe.T_world_cam),
+                            map_odom_transform(ns, robot, row, T_odom_base),
+                            transform_msg(ns, f"{robot}/odom", f"{robot}/base", T_odom_base),
                         ]
                         write("/tf", TF, ns, T[TF](transforms=tf))
                         if fe.rgb:

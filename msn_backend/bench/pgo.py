@@ -259,7 +259,8 @@ def run(
     robot = backend.keys.robots[0]
     key_of = lambda i: backend.keys.pose(robot, i)  # noqa: E731
     records = backend.core.measured_records()  # the objective of final_error: no damping priors
-    final_error = backend.core.measured_error()
+    estimate = backend.core.estimate()
+    final_error = backend.core.measured_error(estimate)
     graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
     odo = odometry_values(graph, key_of)
     rc = cfg.refinement
@@ -273,7 +274,6 @@ def run(
     batch_error = batch.final_error if batch.values is not None else float("nan")
     best_name = "odometry" if batch.initialization == Initialization.ESTIMATE.value else batch.initialization
     factors = file_factors(graph, key_of)
-    estimate = backend.core.estimate()
     file_err = file_error(factors, graph, estimate)
     loops_in_file = len(graph.edges) - (len(graph.pose_ids) - 1)
     loops_kept = sum(1 for r in records if r.kind is FactorKind.LOOP)
@@ -328,7 +328,7 @@ def run(
         from msn_backend.bench.robust import Scorer
 
         scorer = Scorer(read_pose_graph(clean, cfg.graph.planar_lift_sigma), lambda i: backend.keys.pose(robot, i))
-        s = scorer(backend.core.estimate())
+        s = scorer(estimate)
         out.update(
             clean_dataset=Path(clean).name,
             clean_error_ratio=s.error_ratio,

@@ -110,18 +110,13 @@ def _thumbnails(view: GraphView, max_count: int = MAX_THUMBNAILS, width: int = T
     import cv2
 
     from frontends.datasets import decode_rgb, scale_intrinsics
-    from msn_backend import schema
-    from msn_backend.storage.journal import MessageEntry, read_journal
-    from msn_backend.storage.session import SessionDir
 
     try:
-        entries = read_journal(SessionDir.open(view.run_dir).journal_path).entries
+        keyframes = view.keyframe_messages()
     except (OSError, ValueError):
         return []
-    with_images = [e for e in entries if isinstance(e, MessageEntry) and e.message_type == "Keyframe"]
     picked = []
-    for e in with_images:
-        kf = schema.decode(e.data, "Keyframe")
+    for kf in keyframes:
         if kf.rgb is None or kf.intrinsics is None or kf.robot not in view.scheme.robots:
             continue
         row = view.pose_row(view.scheme.pose(kf.robot, kf.id))

@@ -115,7 +115,9 @@ def test_the_fuzzers_reach_the_backend():
     """A fuzzer that never produces a valid message tests nothing: enough of what it draws passes validation."""
     valid: list[bool] = []
 
-    @settings(max_examples=200, deadline=None, database=None)
+    # Derandomized: the share of valid draws varies between random runs (15 of 200 once), and this is a check
+    # of the strategy, not a search for bugs.
+    @settings(max_examples=200, deadline=None, database=None, derandomize=True)
     @given(msg=messages)
     def draw(msg):
         try:

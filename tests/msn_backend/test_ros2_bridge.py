@@ -124,6 +124,7 @@ def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
 
     with BackendProcess(tmp_path / "run", free_port()) as backend:
         assert f"msn-backend listening on {backend.endpoint} (insecure)" in backend.output()
+        # client_config: client mode on the given loopback endpoint, multicast and gossip scouting off
         ros = zenoh.open(client_config([backend.endpoint]))  # the ROS side: a plain client of the router
         bridge_session = zenoh.open(client_config([backend.endpoint]))
         bridge = rb.Ros2Bridge(bridge_session)

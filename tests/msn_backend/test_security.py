@@ -39,6 +39,7 @@ def router(pki):
     """The backend's router, configured as ``serve --secure`` configures it; it answers state queries."""
     port = free_port()
     cfg = security.server_config(pki / "sec", [f"tls/127.0.0.1:{port}"])
+    # server_config: router on a tls/127.0.0.1 endpoint only, multicast and gossip scouting off
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
     got: list[tuple[str, bytes]] = []
     sub = session.declare_subscriber("msn/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
@@ -52,7 +53,7 @@ def router(pki):
 def _connect(endpoint: str, pki, *, sec="sec", name="r1", tls_overrides=None, auth=True):
     """A client session as :func:`client_config` makes it, optionally broken in one place."""
     ident = security.identity(pki / sec, name)
-    cfg = client_config([endpoint], ident)
+    cfg = client_config([endpoint], ident)  # client mode on the loopback endpoint, multicast and gossip scouting off
     cfg.insert_json5("connect/timeout_ms", "2000")
     for key, value in (tls_overrides or {}).items():
         cfg.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
