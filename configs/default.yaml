@@ -217,3 +217,25 @@ zenoh:
   gossip_scouting: false
   # New poses go out at once; moved poses and housekeeping wait while input keeps coming, at most this long.
   moved_poses_max_delay_s: 1.0
+# The ROS 2 bridge (serve --ros2, msn-backend ros2-bridge).
+ros2:
+  # ROS_DOMAIN_ID: the first segment of every rmw_zenoh key.
+  domain: 0
+  # Namespace of the bridge's node and of its per-robot topics (<ns>/<robot>/path).
+  namespace: /msn
+  # ROS node name the bridge declares (ros2 node list).
+  node: msn_backend
+  # frame_id of the optimized poses, the path, the loops and the map cloud.
+  map_frame: map
+  # A robot's odometry frame (child of map_frame on /tf); {robot} is replaced.
+  odom_frame: '{robot}/odom'
+  # QoS history depth of every publisher and subscription (KEEP_LAST).
+  depth: 10
+  # A robot's Path and the loop markers go out at most this often (and last state).
+  path_period_s: 0.2
+  # The map's PointCloud2 goes out this often while the mapping node runs; 0 never.
+  cloud_period_s: 5.0
+  # Image scale of the renders the map cloud is sampled from (one per submap).
+  cloud_scale: 0.125
+  # ROS 2 topics coming in, one entry per robot (see configs/ros2-example.yaml).
+  inputs: []

@@ -104,6 +104,16 @@ class BackendClient:
             self._outbox[msg.seq] = entry
         self._publish(entry)
 
+    def send_next(self, msg: msgspec.Struct) -> msgspec.Struct:
+        """Send ``msg`` as this client's next seq, whatever seq it carries. Validated before a seq is taken, so a
+        message the backend would refuse leaves no gap in the acknowledged sequence (the bridge's converters)."""
+        schema.validate(msg)
+        with self._lock:
+            msg = msgspec.structs.replace(msg, source=self.source, seq=self._seq)
+            self._seq += 1
+        self.send(msg)
+        return msg
+
     def _publish(self, entry: tuple[str, bytes, str, float]) -> None:
         key, data, encoding, _ = entry
         # BLOCK: never drop a measurement under congestion; express: do not wait to fill a batch.

@@ -680,6 +680,7 @@ class Backend:
                 loop_source=lp.source.value,
                 from_id=lp.id_from,
                 to_id=lp.id_to,
+                to_robot=lp.robot_to,
                 **{k: float(v) for k, v in lp.numbers.items()},
             )
 

@@ -175,6 +175,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         mapping=not args.no_mapping,
         rerun=args.rerun,
         secure=args.secure,
+        ros2=args.ros2,
     )
 
 
@@ -185,15 +186,23 @@ def cmd_map(args: argparse.Namespace) -> int:
 
 
 def cmd_ros2_bridge(args: argparse.Namespace) -> int:
+    import dataclasses
     import signal
     import threading
 
     from msn_backend.ros2_bridge import run_bridge
 
+    cfg = load_config(args.config)
+    ros2 = cfg.ros2
+    if args.domain is not None:
+        ros2 = dataclasses.replace(ros2, domain=args.domain)
+    if args.namespace is not None:
+        ros2 = dataclasses.replace(ros2, namespace=args.namespace)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    return run_bridge(args.connect, prefix=args.prefix, domain=args.domain, namespace=args.namespace, stop=stop)
+    prefix = args.prefix or cfg.zenoh.prefix
+    return run_bridge(args.connect, ros2, prefix=prefix, stop=stop, parent_pid=args.parent_pid)
 
 
 def _graph_view(args: argparse.Namespace):
@@ -368,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. configs/zenoh/tls-example.json5)")
     s.add_argument("--no-mapping", action="store_true", help="do not start the mapping node (pose graph only)")
     s.add_argument("--secure", metavar="DIR", help="a directory of 'secure init': TLS only, enrolled clients only")
+    s.add_argument("--ros2", nargs="?", const="", metavar="CONFIG",
+                   help="also start the ROS 2 bridge (ros2 section of CONFIG, default the session's)")  # fmt: skip
     s.add_argument("--rerun", metavar="DEST", help="stream the graph live to a .rrd file or a loopback viewer "
                    "(rerun+http://127.0.0.1:9876/proxy); never spawns one")  # fmt: skip
     s.set_defaults(func=cmd_serve)
@@ -382,9 +393,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     rb = sub.add_parser("ros2-bridge", help="the backend's outputs as ROS 2 topics (rmw_zenoh's wire format)")
     rb.add_argument("--connect", action="append", required=True, help="the backend's Zenoh endpoint (repeatable)")
-    rb.add_argument("--prefix", default="msn", help="the backend's key prefix")
-    rb.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
-    rb.add_argument("--namespace", default="/msn", help="topic namespace (default /msn)")
+    rb.add_argument("--config", help="config preset whose ros2 section is used (default configs/default.yaml)")
+    rb.add_argument("--prefix", help="the backend's key prefix (default: the config's zenoh.prefix)")
+    rb.add_argument("--domain", type=int, help="ROS_DOMAIN_ID (default: ros2.domain, 0)")
+    rb.add_argument("--namespace", help="topic namespace (default: ros2.namespace, /msn)")
+    rb.add_argument("--parent-pid", type=int, help="stop when this process is gone (set by serve --ros2)")
     rb.set_defaults(func=cmd_ros2_bridge)
 
     sec = sub.add_parser("secure", help="enrol robots and viewers: certificates, credentials, access control")

@@ -203,6 +203,42 @@ class ZenohConfig:
 
 
 @dataclass
+class Ros2Input:
+    """One robot's ROS 2 topics that the bridge turns into the backend's messages ('' leaves a stream out)."""
+
+    robot: str = doc("robot", "The backend's robot name for what comes in on these topics.")
+    odometry: str = doc("", "nav_msgs/msg/Odometry topic: keyframes by distance/angle, odometry between them.")
+    prior: str = doc("", "geometry_msgs/msg/PoseWithCovarianceStamped topic (e.g. GNSS): a prior on the keyframe"
+                     " nearest in stamp.")  # fmt: skip
+    image: str = doc("", "sensor_msgs/msg/Image colour topic: with depth_image and camera_info, the RGB-D tracker.")
+    depth_image: str = doc("", "sensor_msgs/msg/Image depth topic (16UC1 millimetres or 32FC1 metres, REP 118).")
+    camera_info: str = doc("", "sensor_msgs/msg/CameraInfo topic of the colour camera.")
+    keyframe_translation_m: float = doc(0.25, "Odometry: a new keyframe after this much translation ...")
+    keyframe_rotation_deg: float = doc(10.0, "... or this much rotation since the last keyframe.")
+    odometry_sigma_rot: float = doc(
+        0.01, "Sigma (rad) of a keyframe step when the Odometry message's covariance is zero or not positive definite."
+    )
+    odometry_sigma_trans: float = doc(
+        0.05, "Sigma (m) of a keyframe step when the Odometry message's covariance is zero or not positive definite."
+    )
+    sync_tolerance_s: float = doc(0.02, "Colour, depth and a prior pair with what lies this close in stamp.")
+
+
+@dataclass
+class Ros2Config:
+    domain: int = doc(0, "ROS_DOMAIN_ID: the first segment of every rmw_zenoh key.")
+    namespace: str = doc("/msn", "Namespace of the bridge's node and of its per-robot topics (<ns>/<robot>/path).")
+    node: str = doc("msn_backend", "ROS node name the bridge declares (ros2 node list).")
+    map_frame: str = doc("map", "frame_id of the optimized poses, the path, the loops and the map cloud.")
+    odom_frame: str = doc("{robot}/odom", "A robot's odometry frame (child of map_frame on /tf); {robot} is replaced.")
+    depth: int = doc(10, "QoS history depth of every publisher and subscription (KEEP_LAST).")
+    path_period_s: float = doc(0.2, "A robot's Path and the loop markers go out at most this often (and last state).")
+    cloud_period_s: float = doc(5.0, "The map's PointCloud2 goes out this often while the mapping node runs; 0 never.")
+    cloud_scale: float = doc(0.125, "Image scale of the renders the map cloud is sampled from (one per submap).")
+    inputs: list[Ros2Input] = doc([], "ROS 2 topics coming in, one entry per robot.")
+
+
+@dataclass
 class Config:
     graph: GraphConfig = section(GraphConfig, "Factor graph and iSAM2.")
     refinement: RefinementConfig = section(RefinementConfig, "Local-to-global batch refinement.")
@@ -211,6 +247,7 @@ class Config:
     tracking: TrackingConfig = section(TrackingConfig, "Front-end tracking thresholds.")
     submaps: MapperConfig = section(MapperConfig, "Neural submaps: allocation, fields, training, memory, distillation.")
     zenoh: ZenohConfig = section(ZenohConfig, "Zenoh transport (loopback only by default).")
+    ros2: Ros2Config = section(Ros2Config, "The ROS 2 bridge (serve --ros2, msn-backend ros2-bridge).")
 
 
 class ConfigError(ValueError):
@@ -304,7 +341,7 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
         elif isinstance(value, enum.Enum):
             out[f.name] = value.value
         elif isinstance(value, list):
-            out[f.name] = list(value)
+            out[f.name] = [config_to_dict(v) if dataclasses.is_dataclass(v) else v for v in value]
         else:
             out[f.name] = value
     return out
@@ -320,5 +357,8 @@ def iter_field_docs(cls: type = Config, prefix: str = "") -> typing.Iterator[tup
     for f in dataclasses.fields(cls):
         key = f"{prefix}.{f.name}" if prefix else f.name
         yield key, f.metadata.get("doc", "")
-        if dataclasses.is_dataclass(hints[f.name]):
-            yield from iter_field_docs(hints[f.name], key)
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from iter_field_docs(tp, key)
+        elif typing.get_origin(tp) is list and dataclasses.is_dataclass(item := typing.get_args(tp)[0]):
+            yield from iter_field_docs(item, f"{key}[]")

@@ -28,7 +28,16 @@ from factors.builders import pose3_from_array
 from frontends.datasets import decode_depth_png, decode_rgb, matrix_from_pose, scale_intrinsics
 from msn_backend import schema
 from msn_backend.config import Config
-from msn_backend.schema import Event, EventKind, Keyframe, PoseUpdate, RenderReply, RenderRequest, SubmapAnchors
+from msn_backend.schema import (
+    Event,
+    EventKind,
+    Keyframe,
+    MapCloud,
+    PoseUpdate,
+    RenderReply,
+    RenderRequest,
+    SubmapAnchors,
+)
 from msn_backend.storage.submaps import SubmapStore
 from msn_backend.submaps.mapper import MapKeyframe, Mapper
 from msn_backend.submaps.render import Pinhole
@@ -82,7 +91,8 @@ class MappingNode:
         """Decoded keyframes waiting for the graph node to take them (their first PoseUpdate)."""
         self.posed: dict[tuple[str, int], torch.Tensor] = {}
         """Keyframes the graph took whose images have not arrived yet."""
-        self.stats = {"keyframes": 0, "rejected": 0, "train_steps": 0, "renders": 0}
+        self.stats = {"keyframes": 0, "rejected": 0, "train_steps": 0, "renders": 0, "clouds": 0}
+        self._clouds: dict[tuple[str, int], tuple[float, torch.Tensor, torch.Tensor]] = {}
 
     def _robot(self, robot: str) -> RobotMap:
         if robot not in self.robots:
@@ -200,6 +210,33 @@ class MappingNode:
             depth=schema.Array.from_numpy(depth.numpy().astype(np.float32)),
         )
 
+    def cloud(self, scale: float) -> MapCloud:
+        """Points on every submap's surface in the world frame (see ``SubmapMapper.surface_points``). A frozen
+        submap's points are rendered once and moved with its anchor after that."""
+        robots, parts = [], []
+        for robot, rm in self.robots.items():
+            for s in rm.mapper.submaps:
+                cached = self._clouds.get((robot, s.id))
+                if cached is None or cached[0] != scale:
+                    p, c = rm.mapper.surface_points(s.id, scale)
+                    cached = (scale, p, (c.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8))
+                    if s.state is SubmapState.FROZEN:
+                        self._clouds[(robot, s.id)] = cached
+                _, p, c = cached
+                T = s.T_world_submap.to(torch.float64)
+                parts.append((len(robots), (p @ T[:3, :3].T + T[:3, 3]).to(torch.float32).numpy(), c.numpy()))
+            robots.append(robot)
+        self.stats["clouds"] += 1
+        pts = np.concatenate([p for _, p, _ in parts]) if parts else np.zeros((0, 3), np.float32)
+        col = np.concatenate([c for _, _, c in parts]) if parts else np.zeros((0, 3), np.uint8)
+        who = np.concatenate([np.full(len(p), i, np.uint8) for i, p, _ in parts]) if parts else np.zeros(0, np.uint8)
+        return MapCloud(
+            robots=robots,
+            robot_of=schema.Array.from_numpy(who),
+            points=schema.Array.from_numpy(pts),
+            colours=schema.Array.from_numpy(col),
+        )
+
     def map_state(self) -> dict:
         robots = {}
         for robot, rm in self.robots.items():
@@ -231,13 +268,14 @@ class MappingNode:
         anchors = s.declare_subscriber(k.out_all("submaps"), zenoh.handlers.FifoChannel(CHANNEL))
         renders = s.declare_queryable(k.render, zenoh.handlers.FifoChannel(64))
         states = s.declare_queryable(k.map_state, zenoh.handlers.FifoChannel(64))
+        clouds = s.declare_queryable(k.map_cloud, zenoh.handlers.FifoChannel(8))
         token = s.liveliness().declare_token(k.mapping_alive)
         print(f"msn-backend mapping ready: device {self.cfg.submaps.device}", flush=True)
         next_parent_check = time.monotonic() + PARENT_CHECK_S
         try:
             while not self.stop.is_set():
                 busy = self._drain(keyframes, poses, anchors)
-                busy |= self._answer(renders, states)
+                busy |= self._answer(renders, states, clouds)
                 if self._train():
                     busy = True
                 if not busy:
@@ -281,7 +319,7 @@ class MappingNode:
                 out.append(msg)
         return out
 
-    def _answer(self, renders, states) -> bool:
+    def _answer(self, renders, states, clouds) -> bool:
         busy = False
         while (q := renders.try_recv()) is not None:
             busy = True
@@ -296,6 +334,18 @@ class MappingNode:
         while (q := states.try_recv()) is not None:
             busy = True
             q.reply(self.keys.map_state, json.dumps(self.map_state()), encoding=zenoh.Encoding("application/json"))
+        while (q := clouds.try_recv()) is not None:
+            busy = True
+            try:  # optional JSON payload {"scale": s}: the renders' image scale
+                ask = json.loads(q.payload.to_bytes()) if q.payload is not None and len(q.payload.to_bytes()) else {}
+                scale = float(ask.get("scale", self.cfg.ros2.cloud_scale))
+                if not 0.0 < scale <= 1.0:
+                    raise ValueError(f"scale must be in (0, 1], got {scale}")
+                reply = self.cloud(scale)
+            except Exception as exc:  # noqa: BLE001 - a failed query is answered with why, the node goes on
+                q.reply_err(json.dumps({"error": f"{type(exc).__name__}: {exc}"}))
+                continue
+            q.reply(self.keys.map_cloud, schema.encode(reply), encoding=zenoh.Encoding(schema.encoding_of(MapCloud)))
         return busy
 
     def _train(self) -> bool:

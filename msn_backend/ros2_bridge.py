@@ -1,21 +1,28 @@
-"""The backend's outputs as ROS 2 topics, on Zenoh the way ``rmw_zenoh`` (Jazzy) puts them (``shared/ROS2.md``).
+"""The backend as ROS 2 topics, on Zenoh the way ``rmw_zenoh`` (Jazzy) puts them (``shared/ROS2.md``).
 
-A Zenoh client of the backend's router. It follows the backend's ``PoseUpdate`` and the front-ends' keyframes, and
-publishes per robot ``R``, under the namespace (default ``/msn``):
-- ``<ns>/R/path`` ``nav_msgs/msg/Path``: the optimized keyframe trajectory, again when it moves (at most every
-  ``path_period_s``, and always its last state);
+A Zenoh client of the backend's router (``serve --ros2`` starts one; ``msn-backend ros2-bridge`` runs it alone),
+configured by the ``ros2`` section. It follows the backend's ``PoseUpdate``, events, the front-ends' keyframes and
+the mapping node's cloud, and publishes under the namespace (default ``/msn``):
+- ``<ns>/R/path`` ``nav_msgs/msg/Path`` per robot ``R``: the optimized keyframe trajectory, again when it moves (at
+  most every ``path_period_s``, and always its last state);
 - ``<ns>/R/pose`` ``geometry_msgs/msg/PoseStamped``: the newest keyframe;
 - ``/tf`` ``tf2_msgs/msg/TFMessage``: ``map -> R/odom``, the correction between the front-end's own pose and the
-  optimized one (REP 105: odometry stays continuous, the backend moves ``odom`` in ``map``).
+  optimized one (REP 105: odometry stays continuous, the backend moves ``odom`` in ``map``);
+- ``<ns>/loops`` ``visualization_msgs/msg/MarkerArray``: accepted loops (green lines) and refused or retracted ones
+  (red), between the keyframes' optimized positions;
+- ``<ns>/map`` ``sensor_msgs/msg/PointCloud2``: points on the submaps' surfaces (x, y, z, rgb), every
+  ``cloud_period_s`` while the mapping node runs.
 
+What comes in from ROS (``ros2.inputs``: Odometry, pose priors, RGB-D images) is :mod:`frontends.ros2_inputs`.
 Each sample is CDR (``rosbags``, Jazzy typestore) on ``<domain>/<topic>/<dds type>/<RIHS01 hash>`` with the 33-byte
-attachment, and the node and each publisher hold liveliness tokens, so ``ros2 topic list`` and ``ros2 topic echo``
-see them. What comes in from ROS (odometry, priors, images) is not bridged yet.
+attachment, and the node and each publisher and subscription hold liveliness tokens, so ``ros2 topic list`` and
+``ros2 topic echo`` see them.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import struct
 import threading
@@ -28,7 +35,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from factors.builders import pose3_from_array
 from msn_backend import schema
-from msn_backend.schema import Keyframe, PoseUpdate
+from msn_backend.config import Ros2Config
+from msn_backend.schema import Event, EventKind, Keyframe, MapCloud, PoseUpdate
 from msn_backend.wire import Keys
 
 log = logging.getLogger(__name__)
@@ -36,6 +44,7 @@ log = logging.getLogger(__name__)
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 T = TYPESTORE.types
 PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
+MARKERS, CLOUD = "visualization_msgs/msg/MarkerArray", "sensor_msgs/msg/PointCloud2"
 LIVELINESS = "@ros2_lv"
 
 
@@ -76,14 +85,22 @@ def node_token(domain: int, zid: str, nid: int, namespace: str, node: str, encla
     return f"{LIVELINESS}/{domain}/{zid}/{nid}/{nid}/NN/{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}"
 
 
+def endpoint_token(
+    domain: int, zid: str, nid: int, eid: int, namespace: str, node: str, topic: str, msgtype: str, depth: int,
+    kind: str = "MP", enclave: str = "",
+) -> str:  # fmt: skip
+    """A publisher's (``MP``) or a subscription's (``MS``) liveliness key."""
+    return (
+        f"{LIVELINESS}/{domain}/{zid}/{nid}/{eid}/{kind}/{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}/"
+        f"{mangle(topic)}/{dds_type(msgtype)}/{type_hash(msgtype)}/{qos(depth)}"
+    )
+
+
 def publisher_token(
     domain: int, zid: str, nid: int, eid: int, namespace: str, node: str, topic: str, msgtype: str, depth: int,
     enclave: str = "",
 ) -> str:  # fmt: skip
-    return (
-        f"{LIVELINESS}/{domain}/{zid}/{nid}/{eid}/MP/{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}/"
-        f"{mangle(topic)}/{dds_type(msgtype)}/{type_hash(msgtype)}/{qos(depth)}"
-    )
+    return endpoint_token(domain, zid, nid, eid, namespace, node, topic, msgtype, depth, "MP", enclave)
 
 
 # -- messages ----------------------------------------------------------------------------------------------
@@ -124,15 +141,57 @@ def transform_msg(stamp_ns: int, parent: str, child: str, row: np.ndarray):
     )
 
 
-def map_odom_transform(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
+def map_odom_transform(
+    stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray, map_frame: str = "map",
+    odom_frame: str = "{robot}/odom",
+):  # fmt: skip
     """``map -> robot/odom`` such that it composed with the front-end's ``odom -> base`` is the optimized pose."""
     T_map_odom = pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse())
-    return transform_msg(stamp_ns, "map", f"{robot}/odom", pose_row(T_map_odom))
+    return transform_msg(stamp_ns, map_frame, odom_frame.format(robot=robot), pose_row(T_map_odom))
 
 
-def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray):
+def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray, **frames):
     """:func:`map_odom_transform` as the ``tf2_msgs/msg/TFMessage`` that ``/tf`` carries."""
-    return T[TF](transforms=[map_odom_transform(stamp_ns, robot, T_map_base, T_odom_base)])
+    return T[TF](transforms=[map_odom_transform(stamp_ns, robot, T_map_base, T_odom_base, **frames)])
+
+
+def line_marker(mid: int, ns: int, points: list[np.ndarray], accepted: bool, frame: str = "map", name: str = ""):
+    """A ``LINE_LIST`` marker (pairs of points): green for accepted loops, red for refused ones."""
+    m = T["visualization_msgs/msg/Marker"]
+    colour = T["std_msgs/msg/ColorRGBA"](r=0.0 if accepted else 1.0, g=1.0 if accepted else 0.0, b=0.0, a=1.0)
+    pts = [T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in points]
+    no_texture = T["sensor_msgs/msg/CompressedImage"](header=ros_header(0, ""), format="", data=np.zeros(0, np.uint8))
+    no_mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
+    return m(
+        header=ros_header(ns, frame), ns=name or ("accepted" if accepted else "refused"), id=mid, type=m.LINE_LIST,
+        action=m.ADD, pose=ros_pose(np.array([0, 0, 0, 0, 0, 0, 1.0])),
+        scale=T["geometry_msgs/msg/Vector3"](x=0.05, y=0.0, z=0.0), color=colour,
+        lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False, points=pts, colors=[],
+        texture_resource="", texture=no_texture, uv_coordinates=[], text="", mesh_resource="", mesh_file=no_mesh,
+        mesh_use_embedded_materials=False,
+    )  # fmt: skip
+
+
+def loops_msg(stamp_ns: int, accepted: list[np.ndarray], refused: list[np.ndarray], frame: str = "map"):
+    """``MarkerArray`` of two line lists (``accepted``, ``refused``: flat lists of segment end points)."""
+    lines = [line_marker(0, stamp_ns, accepted, True, frame), line_marker(1, stamp_ns, refused, False, frame)]
+    return T[MARKERS](markers=lines)
+
+
+def cloud_msg(stamp_ns: int, points: np.ndarray, colours: np.ndarray, frame: str = "map"):
+    """``sensor_msgs/msg/PointCloud2``: float32 x, y, z and the PCL-style packed ``rgb`` (a float32 holding
+    0x00RRGGBB), unorganized (height 1), little endian."""
+    n = len(points)
+    rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    rec["x"], rec["y"], rec["z"] = (points[:, i].astype(np.float32) for i in range(3))
+    c = colours.astype(np.uint32)
+    rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2] if n else np.zeros(0, np.uint32)
+    pf = T["sensor_msgs/msg/PointField"]
+    fields = [pf(name=k, offset=4 * i, datatype=pf.FLOAT32, count=1) for i, k in enumerate(("x", "y", "z", "rgb"))]
+    return T[CLOUD](
+        header=ros_header(stamp_ns, frame), height=1, width=n, fields=fields, is_bigendian=False, point_step=16,
+        row_step=16 * n, data=rec.view(np.uint8).reshape(-1), is_dense=True,
+    )  # fmt: skip
 
 
 # -- the bridge --------------------------------------------------------------------------------------------
@@ -169,24 +228,27 @@ class _Publisher:
 
 
 class Ros2Bridge:
-    """Follows the backend on ``session`` and publishes its outputs as ROS 2 topics (see the module doc)."""
+    """Follows the backend on ``session`` and publishes its outputs as ROS 2 topics (see the module doc); with
+    ``connect`` and ``cfg.inputs``, also brings the configured ROS topics in (:mod:`frontends.ros2_inputs`)."""
 
     def __init__(
         self,
         session: zenoh.Session,
+        cfg: Ros2Config | None = None,
         *,
         prefix: str = "msn",
-        domain: int = 0,
-        namespace: str = "/msn",
-        node: str = "msn_backend",
-        depth: int = 10,
-        path_period_s: float = 0.2,
+        connect: list[str] | None = None,
+        identity=None,
     ):
-        """``path_period_s``: a robot's ``Path`` goes out at most this often (the newest state, also after the
+        """``cfg.path_period_s``: a robot's ``Path`` goes out at most this often (the newest state, also after the
         last update): it holds the whole trajectory, and sent on every update it doubled the backend's closed-loop
         p50 on sphere2500. Poses and TF go out at once."""
-        self.session, self.domain, self.namespace, self.node, self.depth = session, domain, namespace, node, depth
-        self.path_period_s = path_period_s
+        cfg = cfg or Ros2Config()
+        self.cfg = cfg
+        self.session, self.domain, self.namespace, self.node, self.depth = (
+            session, cfg.domain, cfg.namespace, cfg.node, cfg.depth
+        )  # fmt: skip
+        self.path_period_s = cfg.path_period_s
         self._dirty: set[str] = set()
         self._last_path: dict[str, float] = {}
         self.zid = str(session.info.zid())
@@ -195,21 +257,38 @@ class Ros2Bridge:
         self._lock = threading.Lock()
         self._pub_lock = threading.Lock()
         self._robots: dict[str, _Robot] = {}
+        self._loops: dict[int, tuple[bool, tuple[str, int], tuple[str, int]]] = {}
+        self._loops_dirty = False
         self._pubs: dict[tuple[str, str], _Publisher] = {}
-        self._node_token = session.liveliness().declare_token(node_token(domain, self.zid, self.nid, namespace, node))
-        keys = Keys(prefix)
+        self._node_token = session.liveliness().declare_token(
+            node_token(self.domain, self.zid, self.nid, self.namespace, self.node)
+        )
+        self.keys = keys = Keys(prefix)
         self._subs = [
             session.declare_subscriber(keys.out_all("poses"), self._on_poses),
             session.declare_subscriber(keys.inbound_kind_all("keyframe"), self._on_keyframe),
+            session.declare_subscriber(keys.out_all("events"), self._on_event),
         ]
         self.published = 0
+        self.clouds = 0
+        self.inputs = None
+        if cfg.inputs:
+            if connect is None:
+                raise ValueError("ros2.inputs needs the backend's endpoint (connect) for their clients")
+            from frontends.ros2_inputs import Ros2Inputs
+
+            self.inputs = Ros2Inputs(session, cfg, connect, prefix=prefix, entity=self.next_entity, identity=identity)
         self._stop = threading.Event()
-        self._paths = threading.Thread(target=self._path_loop, name="msn-ros2-paths", daemon=True)
-        self._paths.start()
+        self._threads = [threading.Thread(target=self._path_loop, name="msn-ros2-paths", daemon=True)]
+        if cfg.cloud_period_s > 0:
+            self._threads.append(threading.Thread(target=self._cloud_loop, name="msn-ros2-cloud", daemon=True))
+        for t in self._threads:
+            t.start()
 
     def next_entity(self) -> int:
-        self._eid += 1
-        return self._eid
+        with self._lock:
+            self._eid += 1
+            return self._eid
 
     def _publisher(self, topic: str, msgtype: str) -> _Publisher:
         with self._pub_lock:  # Zenoh's callback thread and the path thread both make publishers
@@ -231,6 +310,22 @@ class Ros2Bridge:
             r.stamps[kf.id] = kf.stamp_ns
             r.odom[kf.id] = np.array([*kf.T_world_cam.t, *kf.T_world_cam.q])
 
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = schema.decode(sample.payload.to_bytes(), Event)
+        except schema.SchemaError:
+            return
+        if ev.kind not in (EventKind.LOOP_ACCEPTED, EventKind.LOOP_REJECTED, EventKind.LOOP_RETRACTED):
+            return
+        d = ev.details
+        if not all(isinstance(d.get(k), int) for k in ("loop_id", "from_id", "to_id")):
+            return
+        to_robot = d.get("to_robot") if isinstance(d.get("to_robot"), str) else ev.robot
+        with self._lock:
+            self._loops[d["loop_id"]] = (ev.kind is EventKind.LOOP_ACCEPTED, (ev.robot, d["from_id"]),
+                                         (to_robot or ev.robot, d["to_id"]))  # fmt: skip
+            self._loops_dirty = True
+
     def _on_poses(self, sample: zenoh.Sample) -> None:
         try:
             update = schema.decode(sample.payload.to_bytes(), PoseUpdate)
@@ -245,19 +340,22 @@ class Ros2Bridge:
         return [r.stamps.get(i, 0) for i in ids], [r.poses[i] for i in ids], r.odom.get(ids[-1])
 
     def publish(self, update: PoseUpdate) -> None:
-        robot = update.robot
+        robot, c = update.robot, self.cfg
         with self._lock:
             self._robots.setdefault(robot, _Robot()).poses.update(update.pose_of())
             stamps, rows, odom = self._trajectory(robot)
             self._dirty.add(robot)
-        stamped = T[POSE](header=ros_header(stamps[-1], "map"), pose=ros_pose(rows[-1]))
+            self._loops_dirty |= bool(self._loops)
+        stamped = T[POSE](header=ros_header(stamps[-1], c.map_frame), pose=ros_pose(rows[-1]))
         self._publisher(self._topic(robot, "pose"), POSE).put(stamped, stamps[-1] or None)
         if odom is not None:
-            self._publisher("/tf", TF).put(map_odom_msg(stamps[-1], robot, rows[-1], odom), stamps[-1] or None)
+            tf = map_odom_msg(stamps[-1], robot, rows[-1], odom, map_frame=c.map_frame, odom_frame=c.odom_frame)
+            self._publisher("/tf", TF).put(tf, stamps[-1] or None)
         self.published += 1
 
     def publish_paths(self, force: bool = False) -> None:
-        """The ``Path`` of every robot that moved, where its period has passed (``force``: all of them now)."""
+        """The ``Path`` of every robot that moved, where its period has passed (``force``: all of them now), and
+        the loop markers when a loop or a pose changed."""
         now = time.monotonic()
         with self._lock:
             due = [r for r in self._dirty if force or now - self._last_path.get(r, -1e9) >= self.path_period_s]
@@ -265,8 +363,38 @@ class Ros2Bridge:
             for r in due:
                 self._dirty.discard(r)
                 self._last_path[r] = now
+            loops = None
+            if self._loops_dirty and (force or now - self._last_path.get("", -1e9) >= self.path_period_s):
+                loops, self._loops_dirty, self._last_path[""] = self._loop_segments(), False, now
         for robot, stamps, rows in out:
-            self._publisher(self._topic(robot, "path"), PATH).put(path_msg(stamps, rows), stamps[-1] or None)
+            path = path_msg(stamps, rows, self.cfg.map_frame)
+            self._publisher(self._topic(robot, "path"), PATH).put(path, stamps[-1] or None)
+        if loops is not None:
+            msg = loops_msg(time.time_ns(), *loops, frame=self.cfg.map_frame)
+            self._publisher(f"{self.namespace.rstrip('/')}/loops", MARKERS).put(msg)
+
+    def _loop_segments(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """End points of accepted and refused loops whose keyframes have poses; call with the lock held."""
+        out: tuple[list, list] = ([], [])
+        for ok, (ra, ia), (rb, ib) in self._loops.values():
+            a, b = self._robots.get(ra), self._robots.get(rb)
+            if a is not None and b is not None and ia in a.poses and ib in b.poses:
+                out[0 if ok else 1].extend([a.poses[ia], b.poses[ib]])
+        return out
+
+    def publish_cloud(self, timeout_s: float = 30.0) -> int:
+        """Ask the mapping node for its cloud and publish it; returns the points sent (0 without a mapping node)."""
+        for reply in self.session.get(self.keys.map_cloud, payload=json.dumps({"scale": self.cfg.cloud_scale}),
+                                      timeout=timeout_s):  # fmt: skip
+            if reply.ok is None:
+                log.warning("ROS 2 bridge: the map cloud failed: %s", reply.err.payload.to_string())
+                return 0
+            cloud = schema.decode(reply.ok.payload.to_bytes(), MapCloud)
+            msg = cloud_msg(time.time_ns(), cloud.points.to_numpy(), cloud.colours.to_numpy(), self.cfg.map_frame)
+            self._publisher(f"{self.namespace.rstrip('/')}/map", CLOUD).put(msg)
+            self.clouds += 1
+            return cloud.points.shape[0]
+        return 0
 
     def _path_loop(self) -> None:
         while not self._stop.wait(min(0.05, self.path_period_s)):
@@ -275,27 +403,45 @@ class Ros2Bridge:
             except Exception:  # noqa: BLE001 - the next period tries again
                 log.exception("ROS 2 bridge: could not publish a path")
 
+    def _cloud_loop(self) -> None:
+        while not self._stop.wait(self.cfg.cloud_period_s):
+            try:
+                self.publish_cloud(timeout_s=self.cfg.cloud_period_s)
+            except Exception:  # noqa: BLE001 - the next period tries again
+                log.exception("ROS 2 bridge: could not publish the map cloud")
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
         self._stop.set()
-        self._paths.join(timeout=5)
+        for t in self._threads:
+            t.join(timeout=30)
+        if self.inputs is not None and not self.inputs.close():
+            log.warning("ROS 2 bridge: some ROS input was not acknowledged before closing")
         self.publish_paths(force=True)
         for p in self._pubs.values():
             p.close()
         self._node_token.undeclare()
 
 
-def run_bridge(connect: list[str], *, prefix: str, domain: int, namespace: str, stop: threading.Event) -> int:
-    """``msn-backend ros2-bridge``: a client of the backend's router until ``stop`` is set."""
+def run_bridge(connect: list[str], cfg: Ros2Config, *, prefix: str, stop: threading.Event,
+               parent_pid: int | None = None) -> int:  # fmt: skip
+    """``msn-backend ros2-bridge``: a client of the backend's router until ``stop`` is set (or, started by
+    ``serve --ros2``, until its parent is gone)."""
+    import os
+
     from msn_backend.wire import open_client
 
     session = open_client(connect)
-    bridge = Ros2Bridge(session, prefix=prefix, domain=domain, namespace=namespace)
-    print(f"msn-backend ros2 bridge ready: domain {domain}, namespace {namespace}", flush=True)
+    bridge = Ros2Bridge(session, cfg, prefix=prefix, connect=connect)
+    ins = ", ".join(f"{i.robot} <- {', '.join(t for t in (i.odometry, i.prior, i.image) if t)}" for i in cfg.inputs)
+    print(f"msn-backend ros2 bridge ready: domain {cfg.domain}, namespace {cfg.namespace}"
+          f"{'; in: ' + ins if ins else ''}", flush=True)  # fmt: skip
     try:
         while not stop.wait(0.5):
-            pass
+            if parent_pid is not None and os.getppid() != parent_pid:
+                log.warning("the backend that started this bridge is gone: stopping")
+                break
     finally:
         bridge.close()
         session.close()

@@ -25,7 +25,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from msn_backend.inspect import GraphView
-from msn_backend.ros2_bridge import TYPESTORE, T, map_odom_transform, ros_header, ros_pose, transform_msg
+from msn_backend.ros2_bridge import TYPESTORE, T, line_marker, map_odom_transform, ros_header, ros_pose, transform_msg
 
 PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
 IMAGE, MARKERS, DIAG = (
@@ -34,22 +34,6 @@ IMAGE, MARKERS, DIAG = (
     "diagnostic_msgs/msg/DiagnosticArray",
 )  # noqa: E501
 MAP_FRAME = "map"
-
-
-def _marker(mid: int, ns: int, points: list[np.ndarray], accepted: bool):
-    m = T["visualization_msgs/msg/Marker"]
-    colour = T["std_msgs/msg/ColorRGBA"](r=0.0 if accepted else 1.0, g=1.0 if accepted else 0.0, b=0.0, a=1.0)
-    pts = [T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in points]
-    no_texture = T[IMAGE](header=ros_header(0, ""), format="", data=np.zeros(0, np.uint8))
-    no_mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
-    return m(
-        header=ros_header(ns, MAP_FRAME), ns="accepted" if accepted else "refused", id=mid, type=m.LINE_LIST,
-        action=m.ADD, pose=ros_pose(np.array([0, 0, 0, 0, 0, 0, 1.0])),
-        scale=T["geometry_msgs/msg/Vector3"](x=0.05, y=0.0, z=0.0), color=colour,
-        lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False, points=pts, colors=[],
-        texture_resource="", texture=no_texture, uv_coordinates=[], text="", mesh_resource="", mesh_file=no_mesh,
-        mesh_use_embedded_materials=False,
-    )  # fmt: skip
 
 
 def _status(level: int, name: str, message: str, values: dict):
@@ -118,7 +102,7 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                 b = view.pose_row(key_of.get((lp.robot_to, lp.id_to), -1))
                 ok = lp.status == "accepted"
                 if a is not None and b is not None:
-                    markers.append(_marker(n, last_ns, [a, b], ok))
+                    markers.append(line_marker(n, last_ns, [a, b], ok, MAP_FRAME))
                 where = f"{lp.robot_from}/{lp.id_from} -> {lp.robot_to}/{lp.id_to}"
                 statuses.append(_status(0 if ok else 1, f"loop {lp.loop_id}", f"{lp.status} by {lp.layer}: {lp.reason}",
                                         {"loop": where, "source": lp.source, **lp.numbers}))  # fmt: skip

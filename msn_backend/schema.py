@@ -230,9 +230,23 @@ class RenderReply(msgspec.Struct, frozen=True, kw_only=True):
     opacity_mean: float = 0.0
 
 
+class MapCloud(msgspec.Struct, frozen=True, kw_only=True):
+    """Reply of the mapping node's cloud queryable: points on the submaps' surfaces, in the world frame."""
+
+    version: int = SCHEMA_MAJOR
+    robots: list[str]
+    """The robot of each point, by ``robot_of``."""
+    robot_of: Array
+    """(N,) uint8 index into ``robots``."""
+    points: Array
+    """(N, 3) float32 metres, world frame."""
+    colours: Array
+    """(N, 3) uint8 RGB."""
+
+
 INBOUND_TYPES: tuple[type[_Inbound], ...] = (Keyframe, RelativePose, LoopCandidate, PosePrior)
 OUTBOUND_TYPES: tuple[type[msgspec.Struct], ...] = (PoseUpdate, SubmapAnchors, Event, Ack)
-QUERY_TYPES: tuple[type[msgspec.Struct], ...] = (RenderRequest, RenderReply)
+QUERY_TYPES: tuple[type[msgspec.Struct], ...] = (RenderRequest, RenderReply, MapCloud)
 MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in INBOUND_TYPES + OUTBOUND_TYPES + QUERY_TYPES}
 InboundMessage = Keyframe | RelativePose | LoopCandidate | PosePrior
 
@@ -465,6 +479,15 @@ def validate(msg: Any) -> None:
         _validate_intrinsics(msg.intrinsics, name)
         if msg.intrinsics.width * msg.intrinsics.height > MAX_RENDER_PIXELS:
             raise SchemaError("intrinsics", f"at most {MAX_RENDER_PIXELS} pixels per render", name)
+    elif isinstance(msg, MapCloud):
+        validate_array(msg.points, "points", name, ndim=2, cols=3)
+        validate_array(msg.colours, "colours", name, ndim=2, cols=3)
+        validate_array(msg.robot_of, "robot_of", name, ndim=1)
+        n = msg.points.shape[0]
+        if msg.colours.shape[0] != n or msg.robot_of.shape[0] != n:
+            raise SchemaError("colours", f"{msg.colours.shape[0]} colours, {msg.robot_of.shape[0]} robots, {n} points")
+        if n and int(msg.robot_of.to_numpy().max()) >= len(msg.robots):
+            raise SchemaError("robot_of", f"an index beyond the {len(msg.robots)} robots", name)
 
 
 def endpoints(msg: RelativePose) -> tuple[tuple[str, int], tuple[str, int]]:

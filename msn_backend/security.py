@@ -240,7 +240,8 @@ def _rule(rid: str, messages: list[str], flows: list[str], keys: list[str]) -> d
 def access_control(directory: str | Path, prefix: str = "msn") -> dict:
     """Zenoh ``access_control`` for the router: deny by default; each subject is one certificate name and the
     same user name (both must match). Flows are the router's: ingress is what a client sends it."""
-    alive, queries = f"{prefix}/backend/alive", [f"{prefix}/backend/{q}" for q in ("state", "graph", "render", "map")]
+    alive = f"{prefix}/backend/alive"
+    queries = [f"{prefix}/backend/{q}" for q in ("state", "graph", "render", "map", "cloud")]
     rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
@@ -266,7 +267,7 @@ def access_control(directory: str | Path, prefix: str = "msn") -> dict:
                 _rule(f"{name}-reply", ["reply"], ["egress"], queries),
             ]
         elif role is Role.MAPPING:
-            maps = [f"{prefix}/backend/render", f"{prefix}/backend/map"]
+            maps = [f"{prefix}/backend/{q}" for q in ("render", "map", "cloud")]
             inputs = [f"{prefix}/*/in/keyframe", f"{prefix}/*/out/poses", f"{prefix}/*/out/submaps"]
             own += [
                 _rule("mapping-sub", ["declare_subscriber"], ["ingress"], inputs),

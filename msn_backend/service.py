@@ -29,7 +29,7 @@ from factors.builders import array_from_pose3, msg_from_pose3, pose_rows
 from factors.keys import POSE_CHR, SUBMAP_CHR
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
-from msn_backend.config import Config
+from msn_backend.config import Config, load_config
 from msn_backend.errors import first_line
 from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError, SubmapAnchors
 from msn_backend.storage.session import CONFIG
@@ -392,6 +392,29 @@ class GraphNode:
         return s
 
 
+class BridgeProcess:
+    """The ROS 2 bridge (``msn-backend ros2-bridge``) as a child process of ``serve --ros2``; like the mapping
+    node, it stops by itself when ``serve`` is gone."""
+
+    def __init__(self, config: Path, endpoint: str, prefix: str):
+        cmd = [sys.executable, "-m", "msn_backend.cli", "ros2-bridge", "--connect", endpoint, "--config", str(config)]
+        cmd += ["--prefix", prefix, "--parent-pid", str(os.getpid())]
+        self.proc = subprocess.Popen(cmd)
+
+    def stop(self) -> None:
+        _stop_child(self.proc)
+
+
+def _stop_child(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 class MappingProcess:
     """The mapping node as a child process of ``serve``, connected as a Zenoh client to the graph node's router.
 
@@ -403,13 +426,7 @@ class MappingProcess:
         self.proc = subprocess.Popen(cmd)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        _stop_child(self.proc)
 
 
 def mapping_endpoint(listen: list[str], connect: list[str]) -> str:
@@ -450,9 +467,18 @@ def serve(
     mapping: bool = True,
     rerun: str | None = None,
     secure: str | Path | None = None,
+    ros2: str | None = None,
 ) -> int:
     """``rerun``: a ``.rrd`` path or a loopback viewer address to stream the graph to (see ``rerun_live``).
-    ``secure``: a directory of ``msn-backend secure init``: TLS only, enrolled clients only."""
+    ``secure``: a directory of ``msn-backend secure init``: TLS only, enrolled clients only. ``ros2``: start the
+    ROS 2 bridge with the ``ros2`` section of this preset ('': the session's own config)."""
+    if ros2 is not None and secure is not None:
+        raise ValueError("--ros2 with --secure is not supported yet: the bridge has no enrolled identity")
+    if ros2 is not None:  # a preset the bridge cannot run fails before anything opens
+        from frontends.ros2_inputs import check_input
+
+        for n, inp in enumerate((load_config(ros2) if ros2 else cfg).ros2.inputs):
+            check_input(inp, f"{ros2 or 'the config'}: ros2.inputs[{n}]")
     if rerun is not None:  # imported only here: rerun costs half a second to import
         from msn_backend.viz.rerun_live import LiveRecording, parse_destination
 
@@ -461,7 +487,7 @@ def serve(
     # The session opens first, so a busy port leaves no half-made run directory behind.
     # Where the mapping node will connect, checked before anything opens (an ephemeral port cannot be reached).
     zc, endpoints = _router_config(cfg, listen, zenoh_file, secure)
-    endpoint = mapping_endpoint(endpoints, cfg.zenoh.connect) if mapping else None
+    endpoint = mapping_endpoint(endpoints, cfg.zenoh.connect) if mapping or ros2 is not None else None
     if secure is not None and endpoint is not None:
         from msn_backend.wire import use_identity
 
@@ -486,13 +512,18 @@ def serve(
     node = GraphNode(cfg, backend, session, rerun=live)
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
-    mapper = None
-    if endpoint is not None and backend.session is not None:
-        mapper = MappingProcess(backend.session.path, endpoint)
+    children: list[MappingProcess | BridgeProcess] = []
+    if mapping and endpoint is not None and backend.session is not None:
+        children.append(MappingProcess(backend.session.path, endpoint))
+    if ros2 is not None and endpoint is not None:
+        preset = Path(ros2) if ros2 else (backend.session.path / CONFIG if backend.session else None)
+        if preset is None:
+            raise ValueError("--ros2 without a preset needs a run directory")
+        children.append(BridgeProcess(preset, endpoint, cfg.zenoh.prefix))
     try:
         return node.run()
     finally:
         if node.rerun is not None:  # run() failed before closing it
             node.rerun.close()
-        if mapper is not None:
-            mapper.stop()
+        for child in reversed(children):
+            child.stop()

@@ -78,6 +78,11 @@ class Keys:
         return f"{self.prefix}/backend/map"
 
     @property
+    def map_cloud(self) -> str:
+        """Queryable of the mapping node: a MapCloud (points on the submaps' surfaces) out."""
+        return f"{self.prefix}/backend/cloud"
+
+    @property
     def mapping_alive(self) -> str:
         return f"{self.prefix}/backend/alive_mapping"
 

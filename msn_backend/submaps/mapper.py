@@ -423,19 +423,44 @@ class Mapper:
         return self.resident(best.id)
 
     @torch.no_grad()
+    def surface_points(self, submap_id: int, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, 3) points on the field's surface in the submap's frame and their (N, 3) colours in [0, 1]: the
+        submap rendered from its anchor keyframe at ``scale`` of the image, depth back-projected. In the submap's
+        frame, so a re-anchored submap's points move with it and need no new render."""
+        s = self.resident(submap_id)
+        kf = self.keyframes[s.anchor_key]
+        k = kf.cam
+        w, h = max(1, round(k.width * scale)), max(1, round(k.height * scale))
+        cam = Pinhole(k.fx * w / k.width, k.fy * h / k.height, k.cx * w / k.width, k.cy * h / k.height, w, h)
+        rgb, depth = self.render(kf.T_world_cam, cam, submap=s)
+        pix = pixel_grid(cam)
+        z = depth.reshape(-1)
+        keep = (z > self.cfg.near_m) & (z < self.cfg.far_m)
+        x = (pix[:, 0] - cam.cx) / cam.fx * z
+        y = (pix[:, 1] - cam.cy) / cam.fy * z
+        p_cam = torch.stack([x, y, z, torch.ones_like(z)], dim=-1)[keep].to(torch.float64)
+        p_submap = (s.T_submap(kf.T_world_cam).to(torch.float64) @ p_cam.T).T[:, :3]
+        return p_submap, rgb.reshape(-1, 3)[keep]
+
+    @torch.no_grad()
     def render(
-        self, T_world_cam: torch.Tensor, cam: Pinhole, chunk: int = 8192, depth_guide: torch.Tensor | None = None
+        self,
+        T_world_cam: torch.Tensor,
+        cam: Pinhole,
+        chunk: int = 8192,
+        depth_guide: torch.Tensor | None = None,
+        submap: Submap | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``.
 
         ``depth_guide``: an (H, W) camera-z depth measured from this pose (an RGB-D frame), which places the
         samples as in training instead of a coarse pass searching for the surface (pixels without one, 0,
         still search). This is how RGB-D neural SLAM systems evaluate views; without it, the search costs
-        about 2 dB on the living room.
+        about 2 dB on the living room. ``submap``: render this one instead of the one :meth:`submap_for` picks.
         """
         if not self.submaps:
             raise RuntimeError("nothing to render yet: no submap has been created")
-        s = self.submap_for(T_world_cam)
+        s = submap if submap is not None else self.submap_for(T_world_cam)
         c = self.cfg
         dev = self.device
         pix = pixel_grid(cam)

@@ -17,7 +17,7 @@ from factors.builders import pose3_from_msg
 from frontends.client import BackendClient
 from frontends.datasets import RGBDFolder, downscaled, keyframe_from_frame, pose_from_matrix
 from msn_backend import schema
-from msn_backend.schema import EventKind, RelativeKind, RelativePose, RenderReply, RenderRequest
+from msn_backend.schema import EventKind, MapCloud, RelativeKind, RelativePose, RenderReply, RenderRequest
 from msn_backend.storage.session import Snapshot
 from msn_backend.wire import client_config, query
 from tests.conftest import DATA
@@ -147,6 +147,41 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
     assert depth.shape == (k.height, k.width) and np.isfinite(depth).all()
     bad = get(backend.endpoint, "msn/backend/render", b"\x93not a request")
     assert bad.err is not None and "error" in json.loads(bad.err.payload.to_string())
+
+    # The map cloud (what the ROS 2 bridge publishes): points on every submap's surface, in the world frame,
+    # in front of the cameras that saw them.
+    cloud = schema.decode(query(backend.endpoint, "msn/backend/cloud", b'{"scale": 1.0}', 60.0), MapCloud)
+    pts = cloud.points.to_numpy()
+    assert cloud.robots == ["robot"] and len(pts) > 0.3 * len(submaps) * k.width * k.height
+    assert cloud.colours.to_numpy().shape == pts.shape and np.isfinite(pts).all()
+    T_world_cam0 = T_graph[("x", 0)]
+    z0 = ((pts - T_world_cam0[:3, 3]) @ T_world_cam0[:3, :3])[:, 2]
+    assert np.median(z0) > 0  # the room lies ahead of the first camera, not behind it
+    bad = get(backend.endpoint, "msn/backend/cloud", b'{"scale": 7}')
+    assert bad.err is not None and "scale" in json.loads(bad.err.payload.to_string())["error"]
+
+    # The ROS 2 bridge publishes it as a PointCloud2 on <ns>/map.
+    from msn_backend import ros2_bridge as rb
+    from msn_backend.config import Ros2Config
+
+    got = []
+    ros = zenoh.open(client_config([backend.endpoint]))  # client mode, loopback endpoint, scouting off
+    session = zenoh.open(client_config([backend.endpoint]))
+    sub = ros.declare_subscriber(rb.topic_key(0, "/msn/map", rb.CLOUD), lambda smp: got.append(smp.payload.to_bytes()))
+    bridge = rb.Ros2Bridge(session, Ros2Config(cloud_period_s=0.0, cloud_scale=0.5))
+    try:
+        time.sleep(0.5)
+        sent = bridge.publish_cloud()
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        bridge.close()
+        sub.undeclare()
+        session.close()
+        ros.close()
+    msg = rb.TYPESTORE.deserialize_cdr(got[-1], rb.CLOUD)
+    assert sent > 0 and msg.width == sent and msg.header.frame_id == "map" and len(msg.data) == 16 * sent
 
 
 def get_json(endpoint: str, key: str) -> dict:

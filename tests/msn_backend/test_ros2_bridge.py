@@ -41,17 +41,30 @@ def test_keys_and_tokens_follow_the_contract():
     assert parts[10] == "nav_msgs::msg::dds_::Path_" and parts[11].startswith("RIHS01_") and parts[12] == rb.qos(10)
 
 
-@pytest.mark.parametrize("msgtype", [rb.PATH, rb.POSE, rb.TF])
+@pytest.mark.parametrize("msgtype", [rb.PATH, rb.POSE, rb.TF, rb.MARKERS, rb.CLOUD])
 def test_every_type_round_trips_through_rosbags_cdr(msgtype):
     row = np.array([1.0, 2.0, 3.0, 0.0, 0.0, np.sin(0.2), np.cos(0.2)])
+    pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]])
     msg = {
-        rb.PATH: rb.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
-        rb.POSE: rb.T[rb.POSE](header=rb.ros_header(5, "map"), pose=rb.ros_pose(row)),
-        rb.TF: rb.map_odom_msg(5, "r1", row, row),
-    }[msgtype]
+        rb.PATH: lambda: rb.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
+        rb.POSE: lambda: rb.T[rb.POSE](header=rb.ros_header(5, "map"), pose=rb.ros_pose(row)),
+        rb.TF: lambda: rb.map_odom_msg(5, "r1", row, row),
+        rb.MARKERS: lambda: rb.loops_msg(5, [row, row + 1], []),
+        rb.CLOUD: lambda: rb.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8)),
+    }[msgtype]()
     raw = rb.TYPESTORE.serialize_cdr(msg, msgtype)
     assert raw[:4] == ENCAPSULATION
     assert rb.TYPESTORE.serialize_cdr(rb.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
+
+
+def test_the_cloud_is_x_y_z_and_packed_rgb_as_pcl_reads_it():
+    pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]], np.float32)
+    msg = rb.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8))
+    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 2, 16, 32)
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7),
+                                                                     ("rgb", 12, 7)]  # fmt: skip
+    rec = np.frombuffer(bytes(msg.data), dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])
+    assert np.array_equal(rec["xyz"], pts) and list(rec["rgb"]) == [0xFF000A, 0x010203]
 
 
 class _Cdr:
@@ -108,13 +121,15 @@ def parse_tf(raw: bytes) -> list[tuple[str, str]]:
     return out
 
 
-def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
+def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_path):
     graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
     n = len(graph.pose_ids)
     path_key = f"0/msn/robot/path/nav_msgs::msg::dds_::Path_/{rb.TYPESTORE.hash_rihs01('nav_msgs/msg/Path')}"
     tf_key = f"0/tf/tf2_msgs::msg::dds_::TFMessage_/{rb.TYPESTORE.hash_rihs01('tf2_msgs/msg/TFMessage')}"
+    loops_key = rb.topic_key(0, "/msn/loops", rb.MARKERS)
     paths: list[tuple[bytes, bytes]] = []
     tfs: list[bytes] = []
+    loops: list[bytes] = []
     done = threading.Event()
 
     def on_path(s: zenoh.Sample) -> None:
@@ -122,32 +137,34 @@ def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
         if len(parse_path(paths[-1][0])) == n:
             done.set()
 
-    with BackendProcess(tmp_path / "run", free_port()) as backend:
+    def tokens(session) -> list[str]:
+        return [str(r.ok.key_expr) for r in session.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
+
+    with BackendProcess(tmp_path / "run", free_port(), extra_args=["--ros2"]) as backend:
         assert f"msn-backend listening on {backend.endpoint} (insecure)" in backend.output()
         # client_config: client mode on the given loopback endpoint, multicast and gossip scouting off
         ros = zenoh.open(client_config([backend.endpoint]))  # the ROS side: a plain client of the router
-        bridge_session = zenoh.open(client_config([backend.endpoint]))
-        bridge = rb.Ros2Bridge(bridge_session)
         try:
             subs = [ros.declare_subscriber(path_key, on_path),
-                    ros.declare_subscriber(tf_key, lambda s: tfs.append(s.payload.to_bytes()))]  # fmt: skip
-            time.sleep(0.5)
+                    ros.declare_subscriber(tf_key, lambda s: tfs.append(s.payload.to_bytes())),
+                    ros.declare_subscriber(loops_key, lambda s: loops.append(s.payload.to_bytes()))]  # fmt: skip
+            deadline = time.monotonic() + 60  # serve's bridge child declares its node once it has connected
+            while not any(t.split("/")[5] == "NN" for t in tokens(ros)) and time.monotonic() < deadline:
+                time.sleep(0.2)
             with BackendClient([backend.endpoint], robot="robot", source="ros-test") as client:
                 for batch in stream(graph, robot="robot", source="ros-test"):
                     for msg in batch:
                         client.send(msg)
                 assert client.wait_acked(timeout=60)
             deadline = time.monotonic() + 30
-            while not (done.is_set() and tfs) and time.monotonic() < deadline:
+            while not (done.is_set() and tfs and loops) and time.monotonic() < deadline:
                 time.sleep(0.05)
             last = len(parse_path(paths[-1][0])) if paths else 0
-            assert done.is_set() and tfs, f"{len(paths)} paths (the last with {last} of {n} poses), {len(tfs)} tf"
-            tokens = [str(r.ok.key_expr) for r in ros.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
+            assert done.is_set() and tfs and loops, f"{len(paths)} paths (the last {last} of {n}), {len(tfs)} tf"
+            live = tokens(ros)
             for s in subs:
                 s.undeclare()
         finally:
-            bridge.close()
-            bridge_session.close()
             ros.close()
     heads = [struct.unpack_from("<qqB", att) for _, att in paths]
     assert all(len(att) == 33 for _, att in paths) and {h[2] for h in heads} == {16}
@@ -157,7 +174,10 @@ def test_a_ros_subscriber_sees_the_path_and_tf_while_serve_runs(tmp_path):
     poses = parse_path(raw)
     assert [s for s, _ in poses] == sorted(s for s, _ in poses)
     assert tfs and all(parse_tf(t) == [("map", "robot/odom")] for t in tfs)
-    node = [t for t in tokens if t.split("/")[5] == "NN"]
-    publishers = {t.split("/")[9] for t in tokens if t.split("/")[5] == "MP"}
+    markers = rb.TYPESTORE.deserialize_cdr(loops[-1], rb.MARKERS).markers
+    accepted = [m for m in markers if m.ns == "accepted"][0]
+    assert len(accepted.points) == 2 * 3  # tinyGrid3D's three loops, one segment each
+    node = [t for t in live if t.split("/")[5] == "NN"]
+    publishers = {t.split("/")[9] for t in live if t.split("/")[5] == "MP"}
     assert len(node) == 1 and node[0].split("/")[-1] == "msn_backend"
-    assert publishers == {"%msn%robot%path", "%msn%robot%pose", "%tf"}, tokens
+    assert publishers == {"%msn%robot%path", "%msn%robot%pose", "%tf", "%msn%loops"}, live

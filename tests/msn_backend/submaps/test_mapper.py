@@ -121,6 +121,28 @@ def test_training_lowers_the_loss_and_a_reanchored_submap_renders_the_same():
     assert torch.allclose(rgb, rgb2, atol=1e-4) and torch.allclose(depth, depth2, atol=1e-3)
 
 
+def test_the_surface_points_lie_on_the_scene_and_move_with_a_reanchored_submap():
+    mapper = Mapper(SMALL)
+    for i, x in enumerate([0.0, 0.2, 0.4]):
+        mapper.add_keyframe(keyframe(i, pose(0.05 * i, (x, 0.0, 0.0))))
+    for _ in range(150):
+        mapper.train_step()
+    s = mapper.submaps[0]
+    p_submap, colours = mapper.surface_points(s.id, 0.5)
+    assert len(p_submap) > 0.5 * (CAM.width // 2) * (CAM.height // 2) and colours.shape == p_submap.shape
+    # In the world, the points are where the keyframe's own depth measured the scene (the field learnt it).
+    T = s.T_world_submap
+    p_world = p_submap @ T[:3, :3].T + T[:3, 3]
+    rgb, depth = rgbd(mapper.keyframes[s.anchor_key].T_world_cam)
+    T_cam = mapper.keyframes[s.anchor_key].T_world_cam
+    z_cam = ((p_world - T_cam[:3, 3]) @ T_cam[:3, :3])[:, 2]
+    assert float(z_cam.min()) > SMALL.near_m and float(z_cam.median()) == pytest.approx(float(depth.median()), rel=0.2)
+    delta = pose(0.7, (3.0, -1.0, 2.0))
+    mapper.follow_keyframes({0: delta @ mapper.keyframes[0].T_world_cam})
+    p2, _ = mapper.surface_points(s.id, 0.5)
+    assert torch.allclose(p2, p_submap, atol=1e-3)  # the same in the submap's frame: only the anchor moved
+
+
 def test_a_depth_guide_renders_the_measured_surface_and_an_empty_one_changes_nothing():
     mapper = Mapper(SMALL)
     for i, x in enumerate([0.0, 0.2, 0.4]):
