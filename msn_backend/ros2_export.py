@@ -9,6 +9,8 @@ the ``mcap`` library open it. The topics, per robot ``R`` (frame ids ``map``, ``
   ``T_world_cam``) and ``R/odom -> R/base`` (the front-end's pose), at each keyframe;
 - ``/msn/R/image/compressed`` ``sensor_msgs/msg/CompressedImage``: keyframe JPEGs, where the front-end sent them;
 - ``/msn/loops`` ``visualization_msgs/msg/MarkerArray``: accepted loops in green, refused ones in red, once;
+- ``/msn/map`` ``sensor_msgs/msg/PointCloud2``: points on every saved submap's surface, rendered from its anchor
+  keyframe at the final estimate (the bridge's cloud), once, where the mapping node saved submaps;
 - ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray``: every loop decision and applied refinement.
 
 Adapter code (file system, ROS types); the session's journal is read for what the snapshot does not keep (the
@@ -25,7 +27,17 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from msn_backend.inspect import GraphView
-from msn_backend.ros2_bridge import TYPESTORE, T, line_marker, map_odom_transform, ros_header, ros_pose, transform_msg
+from msn_backend.ros2_bridge import (
+    CLOUD,
+    TYPESTORE,
+    T,
+    cloud_msg,
+    line_marker,
+    map_odom_transform,
+    ros_header,
+    ros_pose,
+    transform_msg,
+)
 
 PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
 IMAGE, MARKERS, DIAG = (
@@ -43,7 +55,48 @@ def _status(level: int, name: str, message: str, values: dict):
     )
 
 
-def export_mcap(view: GraphView, output: str | Path) -> dict:
+def session_cloud(view: GraphView, frontend: dict, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(N, 3) world points and (N, 3) uint8 colours on the surfaces of the submaps the mapping node saved, each
+    rendered from its anchor keyframe where the final estimate has both; None without saved submaps."""
+    import json
+
+    import torch
+
+    from factors.builders import pose3_from_array
+    from msn_backend.config import load_config
+    from msn_backend.storage.session import CONFIG
+    from msn_backend.storage.submaps import META, SubmapStore
+    from msn_backend.submaps.mapper import surface_points
+    from msn_backend.submaps.render import Pinhole
+
+    metas = sorted(Path(view.run_dir).glob("submaps/*/" + META))
+    if not metas:
+        return None
+    config = Path(view.run_dir) / CONFIG
+    cfg = load_config(config if config.is_file() else None).submaps
+    key_of = {(k.robot, k.id): k.key for k in view.snapshot.keyframes}
+    points, colours = [], []
+    for path in metas:
+        meta = json.loads(path.read_text())
+        robot, anchor = meta["robot"] or view.snapshot.robots[0], meta["anchor_kf"]
+        row, kf = view.pose_row(key_of.get((robot, anchor), -1)), frontend.get((robot, anchor))
+        if row is None or kf is None or kf.intrinsics is None:
+            continue
+        field = SubmapStore(view.run_dir, meta["robot"]).load_field(meta["id"])
+        k = kf.intrinsics
+        # A submap's frame is its anchor keyframe's camera (the anchor follows that keyframe), so it is seen from
+        # T_submap_cam = I and placed where the final estimate has the keyframe.
+        cam = Pinhole(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+        p, c = surface_points(field, cfg, torch.eye(4, dtype=torch.float64), cam, scale)
+        T_world_submap = torch.from_numpy(pose3_from_array(row).matrix())
+        points.append((p @ T_world_submap[:3, :3].T + T_world_submap[:3, 3]).numpy())
+        colours.append((c.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).numpy())
+    if not points:
+        return None
+    return np.concatenate(points), np.concatenate(colours)
+
+
+def export_mcap(view: GraphView, output: str | Path, cloud_scale: float = 0.125) -> dict:
     """Write ``output`` (one ``.mcap`` file) from a session directory's graph; returns what it holds."""
     if view.run_dir is None:
         raise ValueError("--format mcap reads the session's journal: give a run directory, not --live")
@@ -114,6 +167,9 @@ def export_mcap(view: GraphView, output: str | Path) -> dict:
                 write("/msn/loops", MARKERS, last_ns, T[MARKERS](markers=markers))
             if statuses:
                 write("/diagnostics", DIAG, last_ns, T[DIAG](header=ros_header(last_ns, ""), status=statuses))
+            cloud = session_cloud(view, frontend, cloud_scale)
+            if cloud is not None:
+                write("/msn/map", CLOUD, last_ns, cloud_msg(last_ns, *cloud, frame=MAP_FRAME))
         (mcap,) = bag.glob("*.mcap")
         output.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(str(mcap), output)

@@ -422,27 +422,12 @@ class Mapper:
         )
         return self.resident(best.id)
 
-    @torch.no_grad()
     def surface_points(self, submap_id: int, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, 3) points on the field's surface in the submap's frame and their (N, 3) colours in [0, 1]: the
-        submap rendered from its anchor keyframe at ``scale`` of the image, depth back-projected. In the submap's
-        frame, so a re-anchored submap's points move with it and need no new render."""
+        """:func:`surface_points` of a submap, seen from its anchor keyframe."""
         s = self.resident(submap_id)
         kf = self.keyframes[s.anchor_key]
-        k = kf.cam
-        w, h = max(1, round(k.width * scale)), max(1, round(k.height * scale))
-        cam = Pinhole(k.fx * w / k.width, k.fy * h / k.height, k.cx * w / k.width, k.cy * h / k.height, w, h)
-        rgb, depth = self.render(kf.T_world_cam, cam, submap=s)
-        pix = pixel_grid(cam)
-        z = depth.reshape(-1)
-        keep = (z > self.cfg.near_m) & (z < self.cfg.far_m)
-        x = (pix[:, 0] - cam.cx) / cam.fx * z
-        y = (pix[:, 1] - cam.cy) / cam.fy * z
-        p_cam = torch.stack([x, y, z, torch.ones_like(z)], dim=-1)[keep].to(torch.float64)
-        p_submap = (s.T_submap(kf.T_world_cam).to(torch.float64) @ p_cam.T).T[:, :3]
-        return p_submap, rgb.reshape(-1, 3)[keep]
+        return surface_points(s.field, self.cfg, s.T_submap(kf.T_world_cam), kf.cam, scale, self.device)
 
-    @torch.no_grad()
     def render(
         self,
         T_world_cam: torch.Tensor,
@@ -451,40 +436,72 @@ class Mapper:
         depth_guide: torch.Tensor | None = None,
         submap: Submap | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``.
-
-        ``depth_guide``: an (H, W) camera-z depth measured from this pose (an RGB-D frame), which places the
-        samples as in training instead of a coarse pass searching for the surface (pixels without one, 0,
-        still search). This is how RGB-D neural SLAM systems evaluate views; without it, the search costs
-        about 2 dB on the living room. ``submap``: render this one instead of the one :meth:`submap_for` picks.
-        """
+        """:func:`render_view` of the submap :meth:`submap_for` picks (or ``submap``) from ``T_world_cam``."""
         if not self.submaps:
             raise RuntimeError("nothing to render yet: no submap has been created")
         s = submap if submap is not None else self.submap_for(T_world_cam)
-        c = self.cfg
-        dev = self.device
-        pix = pixel_grid(cam)
-        o, d = camera_rays(s.T_submap(T_world_cam).to(torch.float32), cam, pix)
-        guide = None
-        if depth_guide is not None:
-            if tuple(depth_guide.shape) != (cam.height, cam.width):
-                raise ValueError(f"depth_guide is {tuple(depth_guide.shape)}, the image {(cam.height, cam.width)}")
-            guide = depth_guide.reshape(-1).float() / ray_z_scale(cam, pix)  # camera-z to distance along the ray
-        rgb, depth = [], []
-        for i in range(0, len(pix), chunk):
-            oo, dd = o[i : i + chunk].to(dev), d[i : i + chunk].to(dev)
-            measured = guide[i : i + chunk] if guide is not None else torch.zeros(len(oo))
-            guess = measured
-            if not bool((measured > 0).all()):
-                # Coarse pass for where the surface is, then the training-time sample layout around it.
-                t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
-                coarse = render_rays(s.field, oo, dd, t)
-                found = torch.where(coarse.opacity > 0.5, surface_depth(coarse, t), 0.0).cpu()
-                guess = torch.where(measured > 0, measured, found)
-            t = sample_depths(
-                len(oo), c.samples, c.near_m, c.far_m, depth=guess, depth_band=c.depth_band, perturb=False
-            ).to(dev)
-            out = render_rays(s.field, oo, dd, t)
-            rgb.append(out.rgb.cpu())
-            depth.append(out.depth.cpu() * ray_z_scale(cam, pix[i : i + chunk]))
-        return torch.cat(rgb).reshape(cam.height, cam.width, 3), torch.cat(depth).reshape(cam.height, cam.width)
+        return render_view(s.field, self.cfg, s.T_submap(T_world_cam), cam, self.device, chunk, depth_guide)
+
+
+@torch.no_grad()
+def render_view(
+    field: TriPlaneField,
+    c: MapperConfig,
+    T_submap_cam: torch.Tensor,
+    cam: Pinhole,
+    dev: str = "cpu",
+    chunk: int = 8192,
+    depth_guide: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H, W, 3) colour and (H, W) camera-z depth of a full image of ``cam``.
+
+    ``depth_guide``: an (H, W) camera-z depth measured from this pose (an RGB-D frame), which places the
+    samples as in training instead of a coarse pass searching for the surface (pixels without one, 0,
+    still search). This is how RGB-D neural SLAM systems evaluate views; without it, the search costs
+    about 2 dB on the living room.
+    """
+    pix = pixel_grid(cam)
+    o, d = camera_rays(T_submap_cam.to(torch.float32), cam, pix)
+    guide = None
+    if depth_guide is not None:
+        if tuple(depth_guide.shape) != (cam.height, cam.width):
+            raise ValueError(f"depth_guide is {tuple(depth_guide.shape)}, the image {(cam.height, cam.width)}")
+        guide = depth_guide.reshape(-1).float() / ray_z_scale(cam, pix)  # camera-z to distance along the ray
+    rgb, depth = [], []
+    for i in range(0, len(pix), chunk):
+        oo, dd = o[i : i + chunk].to(dev), d[i : i + chunk].to(dev)
+        measured = guide[i : i + chunk] if guide is not None else torch.zeros(len(oo))
+        guess = measured
+        if not bool((measured > 0).all()):
+            # Coarse pass for where the surface is, then the training-time sample layout around it.
+            t = sample_depths(len(oo), c.render_samples, c.near_m, c.far_m, perturb=False).to(dev)
+            coarse = render_rays(field, oo, dd, t)
+            found = torch.where(coarse.opacity > 0.5, surface_depth(coarse, t), 0.0).cpu()
+            guess = torch.where(measured > 0, measured, found)
+        t = sample_depths(
+            len(oo), c.samples, c.near_m, c.far_m, depth=guess, depth_band=c.depth_band, perturb=False
+        ).to(dev)
+        out = render_rays(field, oo, dd, t)
+        rgb.append(out.rgb.cpu())
+        depth.append(out.depth.cpu() * ray_z_scale(cam, pix[i : i + chunk]))
+    return torch.cat(rgb).reshape(cam.height, cam.width, 3), torch.cat(depth).reshape(cam.height, cam.width)
+
+
+@torch.no_grad()
+def surface_points(
+    field: TriPlaneField, c: MapperConfig, T_submap_cam: torch.Tensor, k: Pinhole, scale: float, dev: str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) points on the field's surface in the submap's frame and their (N, 3) colours in [0, 1]: the field
+    rendered from ``T_submap_cam`` at ``scale`` of the image, depth back-projected. In the submap's frame, so a
+    re-anchored submap's points move with it and need no new render."""
+    w, h = max(1, round(k.width * scale)), max(1, round(k.height * scale))
+    cam = Pinhole(k.fx * w / k.width, k.fy * h / k.height, k.cx * w / k.width, k.cy * h / k.height, w, h)
+    rgb, depth = render_view(field, c, T_submap_cam, cam, dev)
+    pix = pixel_grid(cam)
+    z = depth.reshape(-1)
+    keep = (z > c.near_m) & (z < c.far_m)
+    x = (pix[:, 0] - cam.cx) / cam.fx * z
+    y = (pix[:, 1] - cam.cy) / cam.fy * z
+    p_cam = torch.stack([x, y, z, torch.ones_like(z)], dim=-1)[keep].to(torch.float64)
+    p_submap = (T_submap_cam.to(torch.float64) @ p_cam.T).T[:, :3]
+    return p_submap, rgb.reshape(-1, 3)[keep]

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
+from rosbags.highlevel import AnyReader
 
 from factors.builders import pose3_from_msg
 from frontends.client import BackendClient
@@ -182,6 +183,20 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
         ros.close()
     msg = rb.TYPESTORE.deserialize_cdr(got[-1], rb.CLOUD)
     assert sent > 0 and msg.width == sent and msg.header.frame_id == "map" and len(msg.data) == 16 * sent
+
+    # The exported MCAP holds the same cloud, from the submaps the mapping node saved at shutdown.
+    from msn_backend.inspect import load_run
+    from msn_backend.ros2_export import export_mcap
+
+    backend.stop()
+    summary = export_mcap(load_run(backend.run_dir), tmp_path / "session.mcap", cloud_scale=0.5)
+    assert summary["messages"]["/msn/map"] == 1
+    with AnyReader([tmp_path / "session.mcap"], default_typestore=rb.TYPESTORE) as reader:
+        (exported,) = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/msn/map"]
+    xyz = np.frombuffer(bytes(exported.data), dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])["xyz"]
+    live = np.frombuffer(bytes(msg.data), dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])["xyz"]
+    assert abs(len(xyz) - len(live)) <= 0.1 * len(live)  # the same submaps, seen the same way
+    assert np.linalg.norm(np.median(xyz, axis=0) - np.median(live, axis=0)) < 0.1
 
 
 def get_json(endpoint: str, key: str) -> dict:
