@@ -7,7 +7,8 @@ import json
 import sys
 import time
 
-from frontends.posegraph import PoseGraphError, plan, read_pose_graph
+from frontends.posegraph import plan, read_pose_graph
+from msn_backend.cliapp import add_verbosity, run, setup_logging
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -281,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     import msn_backend
 
     p = argparse.ArgumentParser(prog="msn-frontend", description="Front-ends for msn-backend.")
+    add_verbosity(p)
     p.add_argument("--version", action="version", version=f"msn-frontend {msn_backend.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("check", help="parse a g2o/TORO pose graph and summarize the message stream it makes")
@@ -350,17 +352,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from msn_backend.security import SecurityError
-    from msn_backend.wire import BackendUnreachable, use_identity
-
     args = build_parser().parse_args(argv)
-    try:
-        if getattr(args, "secure", None) or getattr(args, "identity", None):
-            use_identity(args.secure, args.identity)
-        return args.func(args)
-    except (PoseGraphError, SecurityError, BackendUnreachable) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    setup_logging(args.verbose, args.quiet)
+    return run(_run, args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from msn_backend.wire import use_identity
+
+    if getattr(args, "secure", None) or getattr(args, "identity", None):
+        use_identity(args.secure, args.identity)
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -31,19 +32,27 @@ def stream_batches_to_backend(
     """
     n_msgs = sum(len(b) for b in batches)
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
-    with BackendClient(connect, robot=robot, source=source) as client:
+    with BackendClient(connect, robot=robot, source=source, connect_wait_s=timeout_s) as client:
         if not client.wait_backend(timeout=timeout_s):
             raise BackendUnavailable(f"no backend answered at {connect} within {timeout_s} s")
         t0 = time.perf_counter()
-        for n, batch in enumerate(batches):
-            for msg in batch:
-                client.send(msg)
-            if progress is not None:
-                progress(n + 1, len(batches))
-            if period:
-                time.sleep(max(0.0, t0 + (n + 1) * period - time.perf_counter()))
-        sent_s = time.perf_counter() - t0
-        ok = client.wait_acked(timeout=timeout_s)
+        sent = 0
+        try:
+            for n, batch in enumerate(batches):
+                for msg in batch:
+                    client.send(msg)
+                    sent += 1
+                if progress is not None:
+                    progress(n + 1, len(batches))
+                if period:
+                    time.sleep(max(0.0, t0 + (n + 1) * period - time.perf_counter()))
+            sent_s = time.perf_counter() - t0
+            ok = client.wait_acked(timeout=timeout_s)
+        except KeyboardInterrupt:
+            # Said before the client closes: what was sent and what the backend holds (it journals before acking).
+            print(f"interrupted after {sent} of {n_msgs} messages; the backend acknowledged up to seq {client.acked}, "
+                  f"{client.pending} unacknowledged", file=sys.stderr)  # fmt: skip
+            raise
         total_s = time.perf_counter() - t0
         return {
             "robot": robot,

@@ -260,11 +260,11 @@ class Backend:
         return cls(cfg, session, journal, workers=workers)
 
     @classmethod
-    def resume(cls, run_dir: str | Path, cfg: Config | None = None, *, workers: bool = True) -> Backend:
+    def resume(cls, run_dir: str | Path, cfg: Config | None = None, *, workers: bool = True, progress=None) -> Backend:
         """Rebuild the graph from the journal of ``run_dir`` and carry on appending to it.
 
         The session's own ``config.yaml`` is used unless ``cfg`` is given: the same journal under the same
-        config gives the same graph.
+        config gives the same graph. ``progress(done, total)``: called as journal entries are replayed.
         """
         session = SessionDir.open(run_dir)
         if cfg is None:
@@ -273,10 +273,10 @@ class Backend:
             session.journal_path, cfg.storage.fsync, min_interval_s=cfg.storage.fsync_interval_ms / 1e3
         )
         backend = cls(cfg, session, journal, workers=workers)
-        backend.replay(contents)
+        backend.replay(contents, progress)
         return backend
 
-    def replay(self, contents: JournalContents) -> None:
+    def replay(self, contents: JournalContents, progress=None) -> None:
         """Apply journaled entries in order, without journaling them again."""
         if contents.torn is not None:
             t = contents.torn
@@ -288,7 +288,10 @@ class Backend:
             )
         self._replaying = True
         try:
-            for entry in contents.entries:
+            total = len(contents.entries)
+            for done, entry in enumerate(contents.entries, 1):
+                if progress is not None:
+                    progress(done, total)
                 if isinstance(entry, MessageEntry):
                     self.submit(schema.decode(entry.data, entry.message_type), raw=entry.data)
                 elif isinstance(entry, CommitEntry):

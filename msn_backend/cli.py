@@ -10,7 +10,8 @@ from pathlib import Path
 
 import msn_backend
 from frontends.cli import progress_bar
-from msn_backend.config import ConfigError, load_config
+from msn_backend.cliapp import add_verbosity, run, setup_logging
+from msn_backend.config import load_config
 
 log = logging.getLogger("msn_backend")
 
@@ -347,7 +348,7 @@ def cmd_secure_init(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msn-backend", description="SLAM backend: one iSAM2 graph fed over Zenoh.")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_verbosity(p)
     p.add_argument("--version", action="version", version=f"msn-backend {msn_backend.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -516,19 +517,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    try:
-        if getattr(args, "identity", None) is not None or (getattr(args, "secure", None) and args.command != "serve"):
-            from msn_backend.wire import use_identity
+    setup_logging(args.verbose, args.quiet)
+    return run(_run, args)
 
-            use_identity(args.secure, args.identity)
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"config error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+
+def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "identity", None) is not None or (getattr(args, "secure", None) and args.command != "serve"):
+        from msn_backend.wire import use_identity
+
+        use_identity(args.secure, args.identity)
+    return args.func(args)
 
 
 if __name__ == "__main__":

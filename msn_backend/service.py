@@ -429,6 +429,24 @@ class MappingProcess:
         _stop_child(self.proc)
 
 
+def pick_ports(endpoints: list[str]) -> list[str]:
+    """``tcp/127.0.0.1:0`` (any port) becomes a free port now, so that the mapping node, the bridge and the
+    printed endpoint all know where the router listens."""
+    import socket
+
+    out = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto in ("tcp", "tls") and port == "0":
+            family = socket.AF_INET6 if host.startswith("[") else socket.AF_INET
+            with socket.socket(family, socket.SOCK_STREAM) as s:
+                s.bind((host.strip("[]"), 0))
+                ep = f"{proto}/{host}:{s.getsockname()[1]}"
+        out.append(ep)
+    return out
+
+
 def mapping_endpoint(listen: list[str], connect: list[str]) -> str:
     """Where a local client reaches the backend's router: its first listen endpoint (on loopback)."""
     for ep in listen or connect:
@@ -486,6 +504,7 @@ def serve(
     # zenoh_config: multicast and gossip scouting off, loopback endpoints from the config (or the given file).
     # The session opens first, so a busy port leaves no half-made run directory behind.
     # Where the mapping node will connect, checked before anything opens (an ephemeral port cannot be reached).
+    listen = pick_ports(listen) if listen else None
     zc, endpoints = _router_config(cfg, listen, zenoh_file, secure)
     endpoint = mapping_endpoint(endpoints, cfg.zenoh.connect) if mapping or ros2 is not None else None
     if secure is not None and endpoint is not None:
@@ -499,7 +518,13 @@ def serve(
     mode = "TLS, enrolled clients only" if secure is not None else "insecure"
     print(f"msn-backend listening on {', '.join(endpoints) or 'no endpoint'} ({mode})", flush=True)
     try:
-        backend = Backend.resume(run_dir, cfg) if resume else Backend.create(cfg, run_dir)
+        if resume:
+            from msn_backend.cliapp import ProgressLine
+
+            with ProgressLine("resuming: journal entries replayed") as progress:
+                backend = Backend.resume(run_dir, cfg, progress=progress)
+        else:
+            backend = Backend.create(cfg, run_dir)
     except BaseException:
         session.close()
         raise
