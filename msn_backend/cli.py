@@ -206,6 +206,15 @@ def cmd_ros2_bridge(args: argparse.Namespace) -> int:
     return run_bridge(args.connect, ros2, prefix=prefix, stop=stop, parent_pid=args.parent_pid)
 
 
+def report_console(stderr: bool = False):
+    """Rich tables on a terminal; plain text elsewhere (no colour, no emoji codes such as ``:robot:`` in
+    ``x:robot:12``, and wide enough that no number is cut)."""
+    from rich.console import Console
+
+    tty = (sys.stderr if stderr else sys.stdout).isatty()
+    return Console(stderr=stderr, width=None if tty else 1000, no_color=not tty, emoji=False, highlight=tty)
+
+
 def _graph_view(args: argparse.Namespace):
     from msn_backend.inspect import load_live, load_run
 
@@ -217,13 +226,12 @@ def _graph_view(args: argparse.Namespace):
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from rich.console import Console
 
     from msn_backend import inspect
 
     view = _graph_view(args)
     # With --json, stdout carries nothing but the JSON object; piped output gets wide tables, not 80 columns.
-    console = Console(stderr=args.json, width=None if sys.stdout.isatty() else 160)
+    console = report_console(stderr=args.json)
     if args.key:
         node = inspect.node_report(view, args.key)
         if args.json:
@@ -262,7 +270,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         out = export_mcap(view, args.output or Path(view.run_dir or ".") / "session.mcap")
         print(f"wrote {out['output']}: " + ", ".join(f"{t} {n}" for t, n in sorted(out["messages"].items())))
         return 0
-    text = export(_graph_view(args), ExportFormat(args.format), robot=args.robot)
+    text = export(_graph_view(args), ExportFormat(args.format), robot=args.robot, max_factors=args.max_factors)
     if args.output:
         Path(args.output).write_text(text)
     else:
@@ -271,11 +279,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from rich.console import Console
 
     from msn_backend import evaluation as ev
 
-    console = Console(stderr=args.json)
+    console = report_console(stderr=args.json)
     if args.what == "colmap":
         opts = ev.ColmapOptions(
             max_image_size=args.max_image_size,
@@ -429,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--format", choices=["g2o", "tum", "kitti", "dot", "mcap"], required=True)
     x.add_argument("--output", help="file to write (default: standard output; mcap: RUN_DIR/session.mcap)")
     x.add_argument("--robot", help="tum/kitti: which robot (default: the first)")
+    x.add_argument("--max-factors", type=int, default=2000, help="dot: at most this many edges (loops first; 0: all)")
     x.set_defaults(func=cmd_export)
 
     e = sub.add_parser("eval", help="trajectory error with evo (ate, rpe) or a COLMAP reference (colmap)")

@@ -13,6 +13,7 @@ matplotlib.use("Agg")  # before pyplot: never a window, also where a display exi
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from evo.core.trajectory import PosePath3D, PoseTrajectory3D  # noqa: E402
+from matplotlib.ticker import FuncFormatter, NullFormatter  # noqa: E402
 
 from factors.records import FactorKind  # noqa: E402
 from msn_backend.evaluation import Alignment, TrajectoryFormat, align, associate, read_trajectory  # noqa: E402
@@ -85,6 +86,9 @@ def plot_session(
                 ax_err.plot([h.commit for h in ref_pts], [h.error for h in ref_pts], "g^",
                             label="refinement applied")  # fmt: skip
             ax_err.set_yscale("symlog", linthresh=1.0)  # errors span decades, and start at zero
+            # Plain numbers on the error axis (symlog's default labels read 8.32833x10^-1).
+            ax_err.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.3g}"))
+            ax_err.yaxis.set_minor_formatter(NullFormatter())
             ax_err.legend(loc="best", fontsize=8)
         else:
             ax_err.text(0.5, 0.5, "no history", ha="center", va="center", transform=ax_err.transAxes)

@@ -115,7 +115,7 @@ def test_ctrl_c_on_a_stream_exits_130_quietly_and_says_what_was_acknowledged(bac
     assert "Traceback" not in err and "interrupted after" in err and err.strip().endswith("interrupted"), err
 
 
-def test_resume_says_how_far_the_replay_is(tmp_path, backend_process):
+def test_resume_says_how_far_the_replay_is_and_the_report_is_plain_text_in_a_pipe(tmp_path, backend_process):
     from frontends.graph_stream import stream_to_backend
 
     backend = backend_process(tmp_path / "run")
@@ -124,3 +124,6 @@ def test_resume_says_how_far_the_replay_is(tmp_path, backend_process):
     resumed = backend_process(tmp_path / "run", resume=True)
     resumed.stop()
     assert "resuming: journal entries replayed:" in resumed.output()
+    # Piped, the report is plain text: no colour codes, and x:robot:3 stays itself (Rich reads :robot: as an emoji).
+    p = run([*BACKEND, "inspect", str(tmp_path / "run")])
+    assert p.returncode == 0 and "x:robot:" in p.stdout and "\x1b[" not in p.stdout and "\U0001f916" not in p.stdout

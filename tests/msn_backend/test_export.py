@@ -33,20 +33,27 @@ def test_g2o_round_trip_through_gtsam(view, tmp_path):
     graph, initial = gtsam.readG2o(str(path), True)
     between = [r for r in view.snapshot.records if r.is_between]
     assert graph.size() == len(between) == 89
-    assert sorted(int(k) for k in initial.keys()) == sorted(view.snapshot.keys)
+    # Integer vertex ids, as g2o's own tools read them, each named in a comment line.
+    keys = view.snapshot.keys
+    assert sorted(int(k) for k in initial.keys()) == list(range(len(keys)))
+    text = path.read_text()
+    assert all(f"# VERTEX {i} {view.describe(k)} {k}\n" in text for i, k in enumerate(keys))
     # The same error at the same values: measurements, keys and information order all survived.
     ours = graph_from_records(between)
     assert graph.error(initial) == pytest.approx(ours.error(view.values), rel=1e-9)
-    assert graph.error(view.values) == pytest.approx(ours.error(view.values), rel=1e-9)
+    renamed = gtsam.Values()
+    for i, k in enumerate(keys):
+        renamed.insert(i, view.values.atPose3(k))
+    assert graph.error(renamed) == pytest.approx(ours.error(view.values), rel=1e-9)
     # Noise in GTSAM order [rot, trans] again after the [trans, rot] information of the file.
     f0 = graph.at(0)
     np.testing.assert_allclose(
         np.asarray(f0.noiseModel().covariance()), np.asarray(between[0].covariance).reshape(6, 6), rtol=1e-9
     )
-    assert f0.keys() == between[0].keys
+    assert [keys[i] for i in f0.keys()] == between[0].keys
     assert gtsam.Pose3.equals(f0.measured(), pose3_from_msg(between[0].measurement), 1e-12)
     prior_key = next(r.keys[0] for r in view.snapshot.records if r.kind is FactorKind.PRIOR)
-    assert f"FIX {prior_key}" in path.read_text()
+    assert f"FIX {keys.index(prior_key)}" in text
 
 
 def test_tum_and_kitti_read_back_with_evo(view, tmp_path):
@@ -75,8 +82,14 @@ def test_dot_shows_edges_by_kind_and_the_rejected_loop(view):
     assert dot.count('color="gray40"') == 79 and dot.count('color="forestgreen"') == 10
     q, m = FALSE_LOOP
     assert f'"x:r1:{q}" -- "x:r1:{m}" [color="red", style=dashed' in dot
-    with pytest.raises(ValueError, match="too many"):
-        export_dot(view, max_factors=10)
+    # Nodes sit at the estimate (points, 36 per metre).
+    first = view.snapshot.keys[0]
+    row = view.pose_row(first)
+    assert f'"{view.describe(first)}" [label="{view.describe(first)}", pos="{row[0] * 36:.1f},{row[1] * 36:.1f}"' in dot
+    # Beyond --max-factors the loops stay and the odometry thins, with a warning instead of a refusal.
+    small = export_dot(view, max_factors=30)
+    assert small.count('color="forestgreen"') == 10 and small.count('color="gray40"') == 20
+    assert export_dot(view, max_factors=0).count(" -- ") == dot.count(" -- ")
 
 
 def test_export_cli_to_stdout_and_file(view, tmp_path):
