@@ -413,7 +413,9 @@ class Backend:
         journal accepts exactly what was accepted live. While the journal cannot be written (a full disk), new
         input is refused without being kept or acknowledged: its front-end sends it again.
         """
-        raw = raw if raw is not None else schema.encode(msg)
+        if raw is None:  # in-process: numpy values and all, made what the wire would have delivered
+            msg = schema.canonical(msg)
+            raw = schema.encode(msg)
         digest = zlib.crc32(raw)
         if self.seqs.seen(msg.source, msg.seq):
             if self._digests.get(msg.source, {}).get(msg.seq, digest) != digest:

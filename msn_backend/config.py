@@ -22,7 +22,10 @@ from factors.records import RobustKernelKind
 from msn_backend.configfields import doc, section
 from msn_backend.submaps.config import MapperConfig
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
+PRESETS = Path(__file__).resolve().parent / "configs"
+"""The presets ship inside the package (``configs/`` in the repository is a link to them), so an installed
+backend has them too; ``--config NAME`` finds ``NAME.yaml`` there."""
+DEFAULT_CONFIG_PATH = PRESETS / "default.yaml"
 
 
 class FsyncPolicy(enum.StrEnum):
@@ -314,14 +317,17 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Con
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load a preset; keys it leaves out keep their documented defaults. Without a path: the repository's
-    ``configs/default.yaml``, or, installed without the repository (``pip install .``), the same defaults from
-    the dataclasses (a test keeps the two equal)."""
+    """Load a preset (a path, or the name of one in :data:`PRESETS`); keys it leaves out keep their documented
+    defaults. Without a path: ``default.yaml`` of the presets, else the same defaults from the dataclasses (a
+    test keeps the two equal)."""
     if path is None and not DEFAULT_CONFIG_PATH.is_file():
         return Config()
     path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    if not path.is_file() and path.parent == Path(".") and (PRESETS / f"{path.stem}.yaml").is_file():
+        path = PRESETS / f"{path.stem}.yaml"  # a preset's name: --config trust-frontend-loops
     if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
+        names = ", ".join(sorted(p.stem for p in PRESETS.glob("*.yaml")))
+        raise ConfigError(f"{path}: config file not found (presets: {names})")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:

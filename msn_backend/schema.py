@@ -250,7 +250,17 @@ QUERY_TYPES: tuple[type[msgspec.Struct], ...] = (RenderRequest, RenderReply, Map
 MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in INBOUND_TYPES + OUTBOUND_TYPES + QUERY_TYPES}
 InboundMessage = Keyframe | RelativePose | LoopCandidate | PosePrior
 
-_ENCODER = msgspec.msgpack.Encoder()
+def _numpy_hook(obj: Any) -> Any:
+    """numpy scalars and arrays wherever the schema takes numbers or lists (``np.float64`` sigmas, an
+    ``np.ndarray`` translation): they encode as the plain values they hold."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise NotImplementedError(f"cannot encode objects of type {type(obj).__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_numpy_hook)
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {t: msgspec.msgpack.Decoder(t) for t in MESSAGE_TYPES.values()}
 _AT_RE = re.compile(r"^(?P<reason>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.S)
 
@@ -270,6 +280,16 @@ def parse_encoding(encoding: str) -> tuple[str, int]:
 
 def encode(msg: msgspec.Struct) -> bytes:
     return _ENCODER.encode(msg)
+
+
+def canonical(msg: msgspec.Struct) -> msgspec.Struct:
+    """The message as the wire would deliver it (plain ints, floats and lists; types checked, values not): a
+    message built in-process with numpy values becomes the same message a front-end's would be."""
+    name = type(msg).__name__
+    try:
+        return _DECODERS[type(msg)].decode(encode(msg))
+    except (NotImplementedError, TypeError, OverflowError, msgspec.ValidationError) as exc:
+        raise SchemaError("payload", f"not a valid {name}: {exc}", name) from exc
 
 
 def decode(data: bytes, msg_type: type[msgspec.Struct] | str, *, max_bytes: int | None = None) -> Any:

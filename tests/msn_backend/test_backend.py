@@ -511,3 +511,18 @@ def test_a_loop_whose_gate_fails_is_refused_and_the_commit_goes_on(cfg, monkeypa
     b.submit(odo(7, 2, 3))
     assert b.commit() is not None and b.core.has_key(b.keys.pose("r1", 3))
     b.close()
+
+
+def test_an_in_process_message_built_with_numpy_is_taken_as_the_wire_would_deliver_it(cfg, tmp_path):
+    import numpy as np
+
+    from msn_backend.schema import Keyframe, Pose
+
+    b = Backend.create(cfg, tmp_path / "run", workers=False)
+    try:
+        b.submit(Keyframe(source="fe", seq=np.int64(0), stamp_ns=np.int64(5), robot="r1", id=np.int64(0),
+                          T_world_cam=Pose(t=np.zeros(3), q=np.array([0.0, 0.0, 0.0, 1.0]))))  # fmt: skip
+        b.commit()
+        assert b.summary()["poses"] == 1
+    finally:
+        b.close()

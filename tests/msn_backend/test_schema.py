@@ -185,3 +185,19 @@ def test_pose_update_arrays():
     bad = rows.copy()
     bad[0, 6] = 2.0
     reject(PoseUpdate(graph_version=3, robot="r1", ids=[4, 5], poses=Array.from_numpy(bad)), "poses", "unit norm")
+
+
+def test_numpy_scalars_and_arrays_are_taken_wherever_numbers_are():
+    import numpy as np
+
+    from msn_backend.schema import Pose, RelativeKind, RelativePose, canonical, decode, encode
+
+    plain = RelativePose(source="fe", seq=3, stamp_ns=10, robot="r1", kind=RelativeKind.ODOMETRY, from_id=0,
+                         to_id=1, T_from_to=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]),
+                         covariance=np.diag([1e-2] * 6).ravel().tolist())  # fmt: skip
+    numpy_made = RelativePose(source="fe", seq=np.int64(3), stamp_ns=np.int64(10), robot="r1",
+                              kind=RelativeKind.ODOMETRY, from_id=np.int32(0), to_id=np.uint16(1),
+                              T_from_to=Pose(t=np.array([1.0, 0.0, 0.0]), q=np.array([0.0, 0.0, 0.0, 1.0])),
+                              covariance=list(np.diag([np.float64(1e-2)] * 6).ravel()))  # fmt: skip
+    assert encode(numpy_made) == encode(plain)
+    assert canonical(numpy_made) == plain == decode(encode(numpy_made), RelativePose)
