@@ -207,6 +207,17 @@ def cmd_dataset(args: argparse.Namespace) -> int:
             report.update(
                 descriptor=extractor.name, descriptor_dim=int(d.size), descriptor_ms=1e3 * (time.perf_counter() - t0)
             )
+        if args.export_reference:
+            from pathlib import Path
+
+            from frontends.readers import reference_tum
+
+            text, missing = reference_tum(seq)
+            if not text:
+                raise DatasetError(f"{args.path}: no frame of the selection has a reference pose")
+            Path(args.export_reference).write_text(text)
+            report.update(reference_tum=args.export_reference, reference_poses=len(seq) - missing,
+                          frames_without_reference=missing)  # fmt: skip
     except (DatasetError, DescriptorError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -337,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     _dataset_args(d)
     d.add_argument("--descriptor", choices=["vlad", "salad"], help="also time one global descriptor")
     d.add_argument("--weights", help="checkpoint for --descriptor salad (dino_salad.ckpt); never downloaded")
+    d.add_argument("--export-reference", metavar="FILE.tum",
+                   help="write the reference poses as TUM (the frames' own stamps), for eval ate")  # fmt: skip
     d.set_defaults(func=cmd_dataset)
     v = sub.add_parser("vocab", help="descriptor vocabularies").add_subparsers(dest="vocab_command", required=True)
     vt = v.add_parser("train", help="train the VLAD vocabulary of the weight-free 'vlad' descriptor")

@@ -376,6 +376,12 @@ class _FrameSequence:
     def __iter__(self) -> Iterator[Frame]:
         return self.frames()
 
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        """(stamp_ns, the reference T_world_cam or None) of frame ``i`` without reading its images where the
+        reader can (this default reads the frame)."""
+        f = self[i]
+        return f.stamp_ns, f.T_world_cam
+
     def _frame(self, i: int, rgb: np.ndarray, depth: np.ndarray | None, k: Intrinsics) -> Frame:
         return Frame(
             index=i,
@@ -388,6 +394,16 @@ class _FrameSequence:
         )
 
 
+class _PosedAtRate(_FrameSequence):
+    """Readers whose frames carry ``T_world_cam[i]`` and a stamp from the frame rate (Open3D, NeRF)."""
+
+    T_world_cam: np.ndarray
+    fps: float
+
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        return round(i * 1e9 / self.fps), self.T_world_cam[i].copy()
+
+
 def _find_dir(root: Path, names: tuple[str, ...]) -> Path | None:
     return next((root / n for n in names if (root / n).is_dir()), None)
 
@@ -396,7 +412,7 @@ def _images_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix in _IMAGE_SUFFIXES and p.is_file())
 
 
-class RGBDFolder(_FrameSequence):
+class RGBDFolder(_PosedAtRate):
     """An Open3D/Redwood RGB-D folder: ``image/`` (or ``color/``, ``rgb/``), ``depth/`` uint16 PNGs, a ``.log``.
 
     Colour and depth files pair by sorted name (stems must match); the i-th ``.log`` block is the i-th pair's
@@ -481,7 +497,7 @@ def _natural_key(path: Path) -> list[int | str]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(path))]
 
 
-class NerfTransforms(_FrameSequence):
+class NerfTransforms(_PosedAtRate):
     """A NeRF / instant-ngp ``transforms.json`` scene (RGB only, ``depth_m`` is None).
 
     Poses are converted from OpenGL to OpenCV cameras (``T_world_cam = T_world_gl @ GL_FROM_CV``); the originals

@@ -78,6 +78,8 @@ class FrameSequence(Protocol):
 
     def __getitem__(self, i: int) -> Frame: ...
 
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]: ...
+
     def __iter__(self) -> Iterator[Frame]: ...
 
 
@@ -97,6 +99,9 @@ class Selection(_FrameSequence):
 
     def _load(self, i: int) -> Frame:
         return self.source[self.indices[i]]
+
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        return self.source.reference(self.indices[i])
 
     def close(self) -> None:
         if hasattr(self.source, "close"):
@@ -355,6 +360,10 @@ class TumRGBD(_FrameSequence):
         T = None if self.ground_truth is None else self.ground_truth.at(stamp)
         return Frame(i, rgb, depth, T, self.intrinsics, stamp, path, distortion=self.distortion)
 
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        stamp = self.rgb[i][0]
+        return stamp, None if self.ground_truth is None else self.ground_truth.at(stamp)
+
 
 # -- EuRoC -----------------------------------------------------------------------------------------------
 
@@ -484,6 +493,11 @@ class EuRoC(_FrameSequence):
             right = StereoView(img, self.cam1.intrinsics, self.T_left_right.copy(), False, self.cam1.distortion)
         return Frame(i, rgb, None, T, c.intrinsics, stamp, c.paths[i], distortion=c.distortion, right=right)
 
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        stamp = int(self.cam0.stamps_ns[i])
+        T_world_body = None if self.ground_truth is None else self.ground_truth.at(stamp)
+        return stamp, None if T_world_body is None else T_world_body @ self.cam0.T_body_cam
+
 
 # -- KITTI odometry --------------------------------------------------------------------------------------
 
@@ -599,6 +613,9 @@ class KittiOdometry(_FrameSequence):
             right = StereoView(img, k, self.T_left_right.copy(), True)
         T = None if self.T_world_cam is None else self.T_world_cam[i].copy()
         return Frame(i, rgb, None, T, k, self.stamps_ns[i], self.paths[i], right=right)
+
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        return int(self.stamps_ns[i]), None if self.T_world_cam is None else self.T_world_cam[i].copy()
 
 
 # -- ROS bags --------------------------------------------------------------------------------------------
@@ -760,6 +777,9 @@ class RosBag(_FrameSequence):
     def __len__(self) -> int:
         return len(self._images)
 
+    def reference(self, i: int) -> tuple[int, np.ndarray | None]:
+        return self._images[i].stamp_ns, None  # bags carry no reference pose here
+
     def _message(self, topic: str, entries: list[_BagEntry], i: int) -> tuple[Any, str]:
         e, conn = entries[i], self._conn[topic]
         for _, _, raw in self._reader.messages(connections=[conn], start=e.bag_ns, stop=e.bag_ns + 1):
@@ -878,6 +898,23 @@ def open_dataset(
     return Selection(reader, stride, start, end)
 
 
+def reference_tum(seq: FrameSequence) -> tuple[str, int]:
+    """The reference poses of ``seq`` as TUM lines (``stamp tx ty tz qx qy qz qw``, seconds) and how many frames
+    had none; the stamps are the frames' own, so a keyframe estimate associates with them by stamp."""
+    from frontends.datasets import quaternion_from_rotation
+
+    lines, missing = [], 0
+    for i in range(len(seq)):
+        stamp, T = seq.reference(i)
+        if T is None:
+            missing += 1
+            continue
+        q = quaternion_from_rotation(T[:3, :3])
+        sec = f"{stamp // 1_000_000_000}.{stamp % 1_000_000_000:09d}"
+        lines.append(sec + " " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)) + "\n")
+    return "".join(lines), missing
+
+
 __all__ = [
     "DatasetError",
     "DatasetFormat",
@@ -901,6 +938,7 @@ __all__ = [
     "read_kitti_calib",
     "read_kitti_poses",
     "read_tum_trajectory",
+    "reference_tum",
     "seconds_to_ns",
 ]
 

@@ -317,6 +317,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             ref_format=args.gt_format,
             delta=args.delta,
             max_diff_s=args.max_diff,
+            fps=args.fps,
         )
         ev.render_result(res, console)
         out = res.to_json()
@@ -445,8 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
         m = esub.add_parser(name, help=text)
         m.add_argument("est", help="estimated trajectory")
         m.add_argument("gt", help="reference trajectory")
-        m.add_argument("--format", choices=["tum", "kitti", "euroc"], default="tum", help="trajectory format")
-        m.add_argument("--gt-format", choices=["tum", "kitti", "euroc"], help="reference format (default --format)")
+        formats = ["auto", "tum", "kitti", "euroc", "log", "nerf"]
+        m.add_argument("--format", choices=formats, default="auto", help="estimate's format (default: by the file)")
+        m.add_argument("--gt-format", choices=formats, help="reference format (default: by the file)")
+        m.add_argument("--fps", type=float, help="reference frame rate where it has no stamps (log, nerf: 30; kitti)")
         m.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="alignment (default se3)")
         m.add_argument("--relation", choices=["trans", "angle_deg", "full"], default="trans", help="pose relation")
         m.add_argument("--delta", type=int, default=1, help="rpe: frames between the poses of a pair")

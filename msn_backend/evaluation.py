@@ -21,14 +21,38 @@ from evo.core.trajectory import PosePath3D, PoseTrajectory3D
 from evo.core.units import Unit
 from evo.tools import file_interface
 
+from msn_backend.errors import first_line
+
 
 class TrajectoryFormat(enum.StrEnum):
+    AUTO = "auto"
+    """By the file: ``.log``, ``.json``, ``.csv``, else 8 numbers a line (TUM) or 12 (KITTI)."""
     TUM = "tum"
     """``stamp tx ty tz qx qy qz qw``."""
     KITTI = "kitti"
-    """3x4 row-major per line, no stamps: poses are paired by index."""
+    """3x4 row-major per line, no stamps: poses are paired by index, or by ``i / fps`` where fps is given."""
     EUROC = "euroc"
     """EuRoC ground-truth CSV (stamps in ns)."""
+    LOG = "log"
+    """Open3D / Redwood ``.log`` (the RGB-D folders' ``trajectory.log``): frame ``i`` at ``i / fps``, as the
+    dataset reader stamps its frames."""
+    NERF = "nerf"
+    """NeRF / instant-ngp ``transforms.json`` (OpenCV cameras, frames in the reader's order, at ``i / fps``)."""
+
+
+def detect_trajectory_format(path: Path) -> TrajectoryFormat:
+    suffix = path.suffix.lower()
+    by_suffix = {".log": TrajectoryFormat.LOG, ".json": TrajectoryFormat.NERF, ".csv": TrajectoryFormat.EUROC}
+    if suffix in by_suffix:
+        return by_suffix[suffix]
+    with open(path) as f:
+        for line in f:
+            toks = line.split()
+            if toks and not toks[0].startswith("#"):
+                if len(toks) in (8, 12):
+                    return TrajectoryFormat.TUM if len(toks) == 8 else TrajectoryFormat.KITTI
+                break
+    raise ValueError(f"{path}: cannot tell the trajectory format (8 numbers a line: tum, 12: kitti); give --format")
 
 
 class Alignment(enum.StrEnum):
@@ -77,19 +101,39 @@ class EvalResult:
         return {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in asdict(self).items()}
 
 
-def read_trajectory(path: str | Path, fmt: TrajectoryFormat | str) -> PosePath3D:
-    """A trajectory file through evo's readers; a clear error naming the file when it is missing or malformed."""
+def read_trajectory(path: str | Path, fmt: TrajectoryFormat | str, fps: float | None = None) -> PosePath3D:
+    """A trajectory file through evo's readers (and the dataset readers for ``.log`` and ``transforms.json``);
+    a clear error naming the file when it is missing or malformed. ``fps``: stamps ``i / fps`` for a format
+    without stamps (``log`` and ``nerf`` default to 30, the readers' rate; ``kitti`` stays unstamped without)."""
     path, fmt = Path(path), TrajectoryFormat(fmt)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: trajectory file not found")
+    if fmt is TrajectoryFormat.AUTO:
+        fmt = detect_trajectory_format(path)
     try:
         if fmt is TrajectoryFormat.TUM:
             return file_interface.read_tum_trajectory_file(str(path))
         if fmt is TrajectoryFormat.KITTI:
-            return file_interface.read_kitti_poses_file(str(path))
-        return file_interface.read_euroc_csv_trajectory(str(path))
+            kitti = file_interface.read_kitti_poses_file(str(path))
+            return kitti if fps is None else _at_rate(list(kitti.poses_se3), fps)
+        if fmt is TrajectoryFormat.EUROC:
+            return file_interface.read_euroc_csv_trajectory(str(path))
+        if fmt is TrajectoryFormat.LOG:
+            from frontends.datasets import read_log_trajectory
+
+            return _at_rate(list(read_log_trajectory(path)), fps or 30.0)
+        from frontends.datasets import MissingImage, NerfTransforms
+
+        scene = NerfTransforms(path, missing=MissingImage.SKIP, fps=fps or 30.0)
+        return _at_rate([scene.reference(i)[1] for i in range(len(scene))], fps or 30.0)
     except Exception as exc:  # evo raises its own FileInterfaceException and numpy errors
-        raise ValueError(f"{path}: not a {fmt.value} trajectory: {exc}") from None
+        raise ValueError(f"{path}: not a {fmt.value} trajectory: {first_line(exc)}") from None
+
+
+def _at_rate(poses: list[np.ndarray], fps: float) -> PoseTrajectory3D:
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return PoseTrajectory3D(poses_se3=poses, timestamps=np.arange(len(poses)) / fps)
 
 
 def associate(ref: PosePath3D, est: PosePath3D, max_diff_s: float = 0.01) -> tuple[PosePath3D, PosePath3D]:
@@ -124,17 +168,20 @@ def evaluate(
     metric: Metric,
     est_path: str | Path,
     ref_path: str | Path,
-    fmt: TrajectoryFormat | str = TrajectoryFormat.TUM,
+    fmt: TrajectoryFormat | str = TrajectoryFormat.AUTO,
     alignment: Alignment | str = Alignment.SE3,
     pose_relation: PoseRelation | str = PoseRelation.TRANSLATION,
     ref_format: TrajectoryFormat | str | None = None,
     delta: int = 1,
     max_diff_s: float = 0.01,
+    fps: float | None = None,
 ) -> EvalResult:
-    """ATE or RPE of an estimate against a reference (the same format unless ``ref_format`` says otherwise)."""
+    """ATE or RPE of an estimate against a reference (the same format unless ``ref_format`` says otherwise).
+    ``fps``: the reference's frame rate where its format has no stamps, so that a keyframe estimate (a subset of
+    the frames, at their stamps) pairs with its frames by stamp."""
     metric, alignment, relation = Metric(metric), Alignment(alignment), PoseRelation(pose_relation)
     est = read_trajectory(est_path, fmt)
-    ref = read_trajectory(ref_path, ref_format or fmt)
+    ref = read_trajectory(ref_path, ref_format or fmt, fps)
     ref_m, est_m = associate(ref, est, max_diff_s)
     return evaluate_paths(metric, ref_m, est_m, alignment, relation, str(est_path), str(ref_path), delta,
                           n_est=est.num_poses, n_ref=ref.num_poses)  # fmt: skip

@@ -250,6 +250,7 @@ QUERY_TYPES: tuple[type[msgspec.Struct], ...] = (RenderRequest, RenderReply, Map
 MESSAGE_TYPES: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in INBOUND_TYPES + OUTBOUND_TYPES + QUERY_TYPES}
 InboundMessage = Keyframe | RelativePose | LoopCandidate | PosePrior
 
+
 def _numpy_hook(obj: Any) -> Any:
     """numpy scalars and arrays wherever the schema takes numbers or lists (``np.float64`` sigmas, an
     ``np.ndarray`` translation): they encode as the plain values they hold."""

@@ -132,3 +132,67 @@ def test_colmap_reference_registers_most_fox_images(tmp_path):
     assert res.scale == pytest.approx(1 / scale, rel=1e-6) and res.stats["rmse"] < 1e-6
     unaligned = evaluate_against_colmap(ref, est_file, alignment=Alignment.NONE)
     assert unaligned.stats["rmse"] > 1.0
+
+
+def _keyframe_estimate(T_ref: list[np.ndarray], every: int, fps: float, tmp_path, seed: int = 0):
+    """Every ``every``-th frame, at its stamp ``i / fps``, moved rigidly and with 1 cm of noise: what a replay's
+    keyframes look like against the dataset's per-frame reference."""
+    rng = np.random.default_rng(seed)
+    idx = list(range(0, len(T_ref), every))
+    offset = np.eye(4)
+    offset[:3, 3] = [5.0, -2.0, 1.0]
+    poses = []
+    for i in idx:
+        T = offset @ T_ref[i]
+        T[:3, 3] += rng.normal(0, 0.01, 3)
+        poses.append(T)
+    path = tmp_path / "keyframes.tum"
+    file_interface.write_tum_trajectory_file(
+        str(path), PoseTrajectory3D(poses_se3=poses, timestamps=np.array(idx) / fps)
+    )
+    return path, len(idx)
+
+
+def test_keyframes_are_scored_against_a_datasets_own_reference_by_stamp(tmp_path):
+    from frontends.datasets import read_log_trajectory
+    from frontends.readers import _log_file  # the trajectory the dataset reader itself takes
+
+    room = DATA / "rgbd" / "open3d_livingroom1_clean_micro"
+    if not room.is_dir():
+        pytest.skip(f"{room} not present")
+    log = _log_file(room)
+    est, n = _keyframe_estimate(list(read_log_trajectory(log)), 5, 30.0, tmp_path)
+    direct = evaluate(Metric.ATE, est, log)  # the .log as it is: frames at i / 30 s, as the reader stamps them
+    assert direct.poses_matched == n and direct.stats["rmse"] < 0.03
+    # The same reference written out by the front-end's dataset command scores the same.
+    tum = tmp_path / "reference.tum"
+    out = subprocess.run([sys.executable, "-m", "frontends.cli", "dataset", str(room), "--export-reference", str(tum)],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["reference_poses"] == len(read_log_trajectory(log))
+    exported = evaluate(Metric.ATE, est, tum)
+    assert exported.poses_matched == n and exported.stats["rmse"] == pytest.approx(direct.stats["rmse"], rel=1e-6)
+
+
+def test_a_kitti_reference_per_frame_scores_keyframes_with_its_frame_rate(tmp_path):
+    gt = data_file("trajectories/kitti_odometry_gt/05.txt")
+    poses = list(file_interface.read_kitti_poses_file(str(gt)).poses_se3)[:400]
+    ref = tmp_path / "05.txt"
+    file_interface.write_kitti_poses_file(str(ref), file_interface.PosePath3D(poses_se3=poses))
+    est, n = _keyframe_estimate(poses, 4, 10.0, tmp_path)
+    with pytest.raises(ValueError, match="pair by index"):
+        evaluate(Metric.ATE, est, ref)  # 100 keyframes, 400 frames, and no stamps to pair them by
+    res = evaluate(Metric.ATE, est, ref, fps=10.0)
+    assert res.poses_matched == n and res.stats["rmse"] < 0.03
+
+
+def test_a_nerf_transforms_json_is_a_reference_as_its_reader_poses_it(tmp_path):
+    from frontends.datasets import MissingImage, NerfTransforms
+
+    fox = DATA / "images" / "instant_ngp_fox" / "transforms.json"
+    if not fox.is_file():
+        pytest.skip(f"{fox} not present")
+    scene = NerfTransforms(fox, missing=MissingImage.SKIP)
+    est, n = _keyframe_estimate([scene.reference(i)[1] for i in range(len(scene))], 3, 30.0, tmp_path)
+    res = evaluate(Metric.ATE, est, fox)
+    assert res.poses_matched == n and res.stats["rmse"] < 0.03
