@@ -153,12 +153,17 @@ class BackendClient:
     def acked(self) -> int:
         return self._acked
 
-    def wait_acked(self, timeout: float | None = None, seq: int | None = None) -> bool:
-        """Block until the backend acknowledged everything sent (or up to ``seq``)."""
+    def wait_acked(self, timeout: float | None = None, seq: int | None = None, stalled: bool = False) -> bool:
+        """Block until the backend acknowledged everything sent (or up to ``seq``). ``stalled``: ``timeout``
+        counts from the last new ack, so a busy backend that is still getting through the stream is waited for,
+        and only one that stopped acknowledging is given up on."""
         target = (self._seq - 1) if seq is None else seq
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._acked_cv:
+            last = self._acked
             while self._acked < target:
+                if stalled and timeout is not None and self._acked > last:
+                    last, deadline = self._acked, time.monotonic() + timeout
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return False

@@ -47,7 +47,7 @@ def stream_batches_to_backend(
                 if period:
                     time.sleep(max(0.0, t0 + (n + 1) * period - time.perf_counter()))
             sent_s = time.perf_counter() - t0
-            ok = client.wait_acked(timeout=timeout_s)
+            ok = client.wait_acked(timeout=timeout_s, stalled=True)  # a busy backend is waited for
         except KeyboardInterrupt:
             # Said before the client closes: what was sent and what the backend holds (it journals before acking).
             print(f"interrupted after {sent} of {n_msgs} messages; the backend acknowledged up to seq {client.acked}, "

@@ -164,7 +164,8 @@ class Replayer:
 def replay(
     frames, connect: list[str], cfg: ReplayConfig, *, progress: Progress | None = None, ack_timeout_s: float = 120.0
 ) -> ReplaySummary:
-    """Play ``frames`` (a sequence of :class:`Frame`) into the backend at ``connect``; waits for every ack."""
+    """Play ``frames`` (a sequence of :class:`Frame`) into the backend at ``connect``; waits for every ack (giving
+    up after ``ack_timeout_s`` without a new one)."""
     summary = ReplaySummary()
     if len(frames) == 0:
         raise ValueError("no frames to replay")
@@ -193,6 +194,6 @@ def replay(
                 progress(n + 1, len(frames), summary.keyframes)
             if cfg.rate_hz > 0:
                 time.sleep(max(0.0, t0 + (n + 1) / cfg.rate_hz - time.perf_counter()))
-        summary.all_acked = client.wait_acked(timeout=ack_timeout_s)
+        summary.all_acked = client.wait_acked(timeout=ack_timeout_s, stalled=True)
         summary.total_s = time.perf_counter() - t0
     return summary

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import enum
+import logging
 import shutil
 import tempfile
 import time
@@ -299,6 +300,8 @@ def colmap_reference(
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
     db.unlink(missing_ok=True)
+    # COLMAP logs hundreds of INFO lines through glog; only its warnings and errors reach the user (-v: all).
+    pycolmap.logging.minloglevel = 0 if logging.getLogger().isEnabledFor(logging.DEBUG) else 1
     try:
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = opts.max_image_size if opts.max_image_size > 0 else -1

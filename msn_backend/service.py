@@ -69,6 +69,8 @@ class GraphNode:
         self.backend = backend
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
+        self.interrupted = False
+        """Stopped by SIGINT (Ctrl-C) rather than SIGTERM."""
         self._acked: dict[str, int] = {}
         self._published_version = 0  # graph version of the last full PoseUpdate (after --resume: all poses once)
         self._fresh: tuple[int, set[int]] = (0, set())  # (version, keys) of the last new-poses publish
@@ -130,7 +132,8 @@ class GraphNode:
         finally:
             session.close()
 
-    def request_stop(self, *_args) -> None:
+    def request_stop(self, signum: int | None = None, _frame=None) -> None:
+        self.interrupted = signum == signal.SIGINT
         self.stop.set()
 
     # -- one round of work --------------------------------------------------------------------------------
@@ -546,7 +549,9 @@ def serve(
             raise ValueError("--ros2 without a preset needs a run directory")
         children.append(BridgeProcess(preset, endpoint, cfg.zenoh.prefix))
     try:
-        return node.run()
+        rc = node.run()
+        # Ctrl-C, after the same complete shutdown as SIGTERM: 130 as every command; a supervisor's SIGTERM: 0.
+        return 130 if rc == 0 and node.interrupted else rc
     finally:
         if node.rerun is not None:  # run() failed before closing it
             node.rerun.close()

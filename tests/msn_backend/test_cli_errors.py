@@ -127,3 +127,10 @@ def test_resume_says_how_far_the_replay_is_and_the_report_is_plain_text_in_a_pip
     # Piped, the report is plain text: no colour codes, and x:robot:3 stays itself (Rich reads :robot: as an emoji).
     p = run([*BACKEND, "inspect", str(tmp_path / "run")])
     assert p.returncode == 0 and "x:robot:" in p.stdout and "\x1b[" not in p.stdout and "\U0001f916" not in p.stdout
+
+
+def test_ctrl_c_on_serve_finishes_the_session_and_exits_130(backend_process, tmp_path):
+    backend = backend_process(tmp_path / "run")
+    backend.signal(signal.SIGINT)
+    assert backend.wait(timeout=60) == 130
+    assert (tmp_path / "run" / "summary.json").is_file() and "Traceback" not in backend.output()
