@@ -427,7 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--rrd", help="write a Rerun recording here")
     i.add_argument("--plot", help="write a PNG here (trajectory, error over time, loop decisions)")
     i.add_argument("--gt", help="--plot: ground-truth trajectory to plot against (aligned with evo)")
-    i.add_argument("--gt-format", choices=["tum", "kitti", "euroc"], default="tum", help="format of --gt")
+    i.add_argument("--gt-format", choices=["auto", "tum", "kitti", "euroc", "log", "nerf"], default="auto",
+                   help="format of --gt (default: by the file; trajectory.log, transforms.json too)")  # fmt: skip
     i.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="--gt: alignment")
     i.add_argument("--robot", help="--plot: which robot's trajectory (default: the first)")
     i.set_defaults(func=cmd_inspect)

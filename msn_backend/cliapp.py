@@ -16,8 +16,8 @@ from collections.abc import Callable
 from msn_backend.errors import first_line
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-THIRD_PARTY = ("matplotlib", "PIL", "rerun", "urllib3", "asyncio", "rosbags", "torch", "numba", "zenoh", "h5py")
-"""Loggers kept at WARNING unless ``-v``: their INFO lines say nothing a user of this tool acts on."""
+OURS = ("msn_backend", "frontends", "factors")
+"""Our loggers speak at INFO; everyone else's (numexpr, matplotlib, rerun, ...) only at WARNING unless ``-v``."""
 
 
 def add_verbosity(p: argparse.ArgumentParser) -> None:
@@ -27,13 +27,13 @@ def add_verbosity(p: argparse.ArgumentParser) -> None:
 
 
 def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
-    level = logging.DEBUG if verbose else logging.ERROR if quiet else logging.INFO
+    ours = logging.DEBUG if verbose else logging.ERROR if quiet else logging.INFO
     logging.basicConfig(
-        level=level, format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S",
-        force=True,
+        level=logging.DEBUG if verbose else max(ours, logging.WARNING),
+        format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True,
     )  # fmt: skip
-    for name in THIRD_PARTY:
-        logging.getLogger(name).setLevel(level if verbose else max(level, logging.WARNING))
+    for name in OURS:
+        logging.getLogger(name).setLevel(ours)
 
 
 def explain(exc: BaseException) -> tuple[int, str]:

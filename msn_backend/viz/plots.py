@@ -30,7 +30,7 @@ LAYER_MARKERS = {"verification": "x", "mahalanobis": "v", "pcm": "s", "post_chec
 @dataclass
 class GroundTruth:
     path: Path
-    fmt: TrajectoryFormat = TrajectoryFormat.TUM
+    fmt: TrajectoryFormat = TrajectoryFormat.AUTO
     alignment: Alignment = Alignment.SE3
 
 
