@@ -121,6 +121,11 @@ def parse_tf(raw: bytes) -> list[tuple[str, str]]:
     return out
 
 
+def accepted_points(raw: bytes) -> int:
+    markers = rb.TYPESTORE.deserialize_cdr(raw, rb.MARKERS).markers
+    return sum(len(m.points) for m in markers if m.ns == "accepted")
+
+
 def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_path):
     graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
     n = len(graph.pose_ids)
@@ -156,8 +161,10 @@ def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_p
                     for msg in batch:
                         client.send(msg)
                 assert client.wait_acked(timeout=60)
-            deadline = time.monotonic() + 30
-            while not (done.is_set() and tfs and loops) and time.monotonic() < deadline:
+            deadline = time.monotonic() + 30  # the loops' events come after their poses: wait for all three
+            while not (done.is_set() and tfs and loops and accepted_points(loops[-1]) == 6) and (
+                time.monotonic() < deadline
+            ):
                 time.sleep(0.05)
             last = len(parse_path(paths[-1][0])) if paths else 0
             assert done.is_set() and tfs and loops, f"{len(paths)} paths (the last {last} of {n}), {len(tfs)} tf"
@@ -174,9 +181,7 @@ def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_p
     poses = parse_path(raw)
     assert [s for s, _ in poses] == sorted(s for s, _ in poses)
     assert tfs and all(parse_tf(t) == [("map", "robot/odom")] for t in tfs)
-    markers = rb.TYPESTORE.deserialize_cdr(loops[-1], rb.MARKERS).markers
-    accepted = [m for m in markers if m.ns == "accepted"][0]
-    assert len(accepted.points) == 2 * 3  # tinyGrid3D's three loops, one segment each
+    assert accepted_points(loops[-1]) == 2 * 3  # tinyGrid3D's three loops, one segment each
     node = [t for t in live if t.split("/")[5] == "NN"]
     publishers = {t.split("/")[9] for t in live if t.split("/")[5] == "MP"}
     assert len(node) == 1 and node[0].split("/")[-1] == "msn_backend"
