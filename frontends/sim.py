@@ -639,7 +639,9 @@ class Simulator:
     def batches(
         self, robot: str = "robot", source: str | None = None, period_ns: int = 100_000_000
     ) -> list[list[InboundMessage]]:
-        """Per keyframe, what the robot sends: the Keyframe, its odometry, then any random false loop from it."""
+        """Per keyframe, what the robot sends: the Keyframe, its odometry, then any random false loop from it.
+        A keyframe's stamp is its frame's (``frame index x period_ns``, KITTI's 10 Hz by default), so the estimate
+        scores against the trajectory file per frame by stamp (``eval ate EST 00.txt --fps 10``)."""
         cfg = self.config
         source = source or f"sim-{robot}"
         header = {"source": source, "robot": robot}
@@ -654,7 +656,7 @@ class Simulator:
         loop_cov = _flat_covariance(np.diag(np.square(loop_sigmas)))
         out: list[list[InboundMessage]] = []
         for k, obs in enumerate(self.observations):
-            stamp = k * period_ns
+            stamp = int(self.frame_indices[k]) * period_ns
             features = LocalFeatures(
                 keypoints=Array.from_numpy(obs.keypoints),
                 descriptors=Array.from_numpy(obs.descriptors),

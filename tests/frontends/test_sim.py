@@ -309,7 +309,7 @@ def test_messages_follow_the_schema(sim05):
     k_intr = sim05.intrinsics
     for k, batch in enumerate(batches):
         kf = batch[0]
-        assert isinstance(kf, Keyframe) and kf.id == k and kf.stamp_ns == k * 100_000_000
+        assert isinstance(kf, Keyframe) and kf.id == k and kf.stamp_ns == int(sim05.frame_indices[k]) * 100_000_000
         for msg in batch:
             assert msg.source == "sim-test" and msg.robot == "r7"
             again = schema.decode(schema.encode(msg), type(msg))
@@ -357,3 +357,24 @@ def test_cli_reports_a_malformed_trajectory(tmp_path, capsys):
     path.write_text("0 0 0 0 0 0 1\n")
     assert frontend_main(["sim", str(path), "--format", "tum", "--dry-run"]) == 1
     assert "bad.txt:1" in capsys.readouterr().err
+
+
+def test_keyframes_score_against_the_trajectory_file_per_frame_by_stamp(sim05, tmp_path):
+    """The keyframes' stamps are their frames' (10 Hz), so ``eval ate EST 05.txt --fps 10`` pairs each keyframe with
+    its frame of the KITTI file."""
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.tools import file_interface
+
+    from frontends.datasets import matrix_from_pose
+    from msn_backend.evaluation import Metric, evaluate
+
+    kfs = [b[0] for b in sim05.batches()]
+    est = tmp_path / "est.tum"
+    poses = [matrix_from_pose(k.T_world_cam) for k in kfs]
+    stamps = np.array([k.stamp_ns for k in kfs]) / 1e9
+    file_interface.write_tum_trajectory_file(str(est), PoseTrajectory3D(poses_se3=poses, timestamps=stamps))
+    ref = tmp_path / "05.txt"
+    file_interface.write_kitti_poses_file(str(ref), file_interface.PosePath3D(poses_se3=list(kitti("05")[:1600])))
+    res = evaluate(Metric.ATE, est, ref, fps=10.0)
+    assert res.poses_matched == len(kfs) < 1600
+    assert 0 < res.stats["rmse"] < 20  # the drifting odometry guesses (paired by keyframe index instead: >100 m)
