@@ -10,6 +10,7 @@ goes through the client's outbox, so a backend restart loses nothing.
 from __future__ import annotations
 
 import enum
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -176,24 +177,36 @@ def replay(
             raise RuntimeError(f"no backend answered on {connect} within 10 s (is msn-backend serve running?)")
         counter = iter(range(1 << 62))
         t0 = time.perf_counter()
-        for n, frame in enumerate(frames):
-            while updates:  # the backend's corrections (loop closures) reach the tracker between frames
-                replayer.on_pose_update(updates.pop(0))
-                summary.pose_updates += 1
-            msgs, T = replayer.step(frame, lambda: next(counter))
-            for m in msgs:
-                client.send(m)
-            summary.messages += len(msgs)
-            summary.keyframes += bool(msgs)
-            if msgs:
-                summary.keyframe_frames.append(frame.index)
-            summary.frames += 1
-            summary.frame_indices.append(frame.index)
-            summary.T_world_cam.append(T)
-            if progress is not None:
-                progress(n + 1, len(frames), summary.keyframes)
-            if cfg.rate_hz > 0:
-                time.sleep(max(0.0, t0 + (n + 1) / cfg.rate_hz - time.perf_counter()))
+        try:
+            _play(frames, replayer, client, cfg, counter, summary, updates, progress, t0)
+        except KeyboardInterrupt:
+            print(f"interrupted after {summary.frames} of {len(frames)} frames ({summary.keyframes} keyframes); the "
+                  f"backend acknowledged up to seq {client.acked}, {client.pending} unacknowledged",
+                  file=sys.stderr)  # fmt: skip
+            raise
         summary.all_acked = client.wait_acked(timeout=ack_timeout_s, stalled=True)
         summary.total_s = time.perf_counter() - t0
     return summary
+
+
+def _play(frames, replayer: Replayer, client: BackendClient, cfg: ReplayConfig, counter, summary: ReplaySummary,
+          updates: list, progress: Progress | None, t0: float) -> None:  # fmt: skip
+    """Every frame through the replayer to the client, paced by ``cfg.rate_hz``."""
+    for n, frame in enumerate(frames):
+        while updates:  # the backend's corrections (loop closures) reach the tracker between frames
+            replayer.on_pose_update(updates.pop(0))
+            summary.pose_updates += 1
+        msgs, T = replayer.step(frame, lambda: next(counter))
+        for m in msgs:
+            client.send(m)
+        summary.messages += len(msgs)
+        summary.keyframes += bool(msgs)
+        if msgs:
+            summary.keyframe_frames.append(frame.index)
+        summary.frames += 1
+        summary.frame_indices.append(frame.index)
+        summary.T_world_cam.append(T)
+        if progress is not None:
+            progress(n + 1, len(frames), summary.keyframes)
+        if cfg.rate_hz > 0:
+            time.sleep(max(0.0, t0 + (n + 1) / cfg.rate_hz - time.perf_counter()))
