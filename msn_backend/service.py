@@ -69,6 +69,8 @@ class GraphNode:
         self.backend = backend
         self.keys = Keys(cfg.zenoh.prefix)
         self.stop = threading.Event()
+        self.endpoints: list[str] = []
+        """Where the router listens (said in the ready line)."""
         self.interrupted = False
         """Stopped by SIGINT (Ctrl-C) rather than SIGTERM."""
         self._acked: dict[str, int] = {}
@@ -96,7 +98,9 @@ class GraphNode:
             # Ready means ready: front-ends that see the token find no worker booting beside their stream.
             self.backend.wait_ready()
             token = session.liveliness().declare_token(self.keys.backend_alive)
-            print(f"msn-backend ready: {json.dumps(self.state())}", flush=True)
+            state = self.state()
+            where = f"on {', '.join(self.endpoints) or 'no endpoint'}, session {state['run_dir']}"
+            print(f"msn-backend ready {where}: {json.dumps(state)}", flush=True)
             try:
                 while not self.stop.is_set():
                     busy = self._step(inbound, queries_state, queries_graph, alive)
@@ -538,6 +542,7 @@ def serve(
         backend.close()
         raise
     node = GraphNode(cfg, backend, session, rerun=live)
+    node.endpoints = endpoints
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
     children: list[MappingProcess | BridgeProcess] = []

@@ -94,6 +94,8 @@ def test_any_port_is_picked_and_said(tmp_path):
         port = int(line.split("tcp/127.0.0.1:")[1].split()[0])
         with socket.create_connection(("127.0.0.1", port), timeout=10):
             pass  # the router listens there
+        ready = proc.stdout.readline()
+        assert ready.startswith(f"msn-backend ready on tcp/127.0.0.1:{port}, session {tmp_path / 'run'}: "), ready
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
