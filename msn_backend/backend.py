@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import time
 import zlib
 from collections import deque
@@ -204,6 +205,8 @@ class Backend:
         self._next_record_id = 0
         # Per source, seq -> crc32 of the accepted message, to tell an exact re-send from a reused seq. Kept for
         # the last DIGEST_WINDOW seqs below the ack point, so memory stays bounded on long sessions.
+        self._error_cache: tuple[int, float, float] = (-1, 0.0, -math.inf)
+        """(graph version, measured error, when) of the last error :meth:`summary` computed."""
         self._digests: dict[str, dict[int, int]] = {}
         self._digests_pruned: dict[str, int] = {}
         self.sources: dict[str, str] = {}
@@ -1411,7 +1414,18 @@ class Backend:
             except JournalWriteError as exc:
                 self._storage_failed(exc)
 
-    def summary(self) -> dict:
+    def _error(self, max_age_s: float) -> float:
+        version, error, at = self._error_cache
+        now = time.monotonic()
+        if max_age_s <= 0 or (version != self.core.version and now - at >= max_age_s):
+            error = self.core.measured_error() if self.core.records else 0.0
+            self._error_cache = (self.core.version, error, now)
+        return self._error_cache[1]
+
+    def summary(self, error_max_age_s: float = 0.0) -> dict:
+        """Counts, the graph's error and latency percentiles. ``error_max_age_s``: the error may be that old (its
+        ``error_graph_version`` says of which graph): it needs the full estimate, a back-substitution over every
+        pose, which a state query under load must not pay each time (the service's queries pass 5 s)."""
 
         def pct(q: float) -> float:
             return 1e3 * self.latency.quantile_s(q)
@@ -1425,7 +1439,8 @@ class Backend:
             "submaps": int((kinds_of_keys == ord(SUBMAP_CHR)).sum()),
             "factors": len(self.core.records),
             "factors_by_kind": kinds,
-            "error": self.core.measured_error() if self.core.records else 0.0,
+            "error": self._error(error_max_age_s),
+            "error_graph_version": self._error_cache[0],
             "damping_factors": len(self.core.damping),
             "graph_version": self.core.version,
             "updates": self.stats.updates,

@@ -390,13 +390,17 @@ class GraphNode:
                 self._put(self.keys.out(robot, "ack"), Ack(source=source, seq=seq))
 
     def state(self) -> dict:
-        s = self.backend.summary()
+        s = self.backend.summary(error_max_age_s=STATE_ERROR_MAX_AGE_S)
         s.update(
             uptime_s=time.time() - self._started,
             acked=dict(self._acked),
             run_dir=str(self.backend.session.path) if self.backend.session else None,
         )
         return s
+
+
+STATE_ERROR_MAX_AGE_S = 5.0
+"""A state query's graph error may be this old: computing it is a back-substitution over every pose."""
 
 
 class BridgeProcess:

@@ -526,3 +526,29 @@ def test_an_in_process_message_built_with_numpy_is_taken_as_the_wire_would_deliv
         assert b.summary()["poses"] == 1
     finally:
         b.close()
+
+
+def test_a_state_query_under_load_does_not_back_substitute_every_time(cfg, tmp_path, monkeypatch):
+    """The summary's error needs the whole estimate; a query may take one up to its age limit old, an exact summary
+    (the session's at close) never does."""
+    from msn_backend.schema import Keyframe, Pose, RelativeKind, RelativePose
+
+    b = Backend.create(cfg, tmp_path / "run", workers=False)
+    try:
+        calls = []
+        real = b.core.estimate
+        monkeypatch.setattr(b.core, "estimate", lambda: calls.append(1) or real())
+        step, cov = Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]), np.diag([1e-2] * 6).ravel().tolist()
+        for i in range(3):
+            b.submit(Keyframe(source="fe", seq=2 * i, stamp_ns=i + 1, robot="r1", id=i,
+                              T_world_cam=Pose(t=[float(i), 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])))  # fmt: skip
+            if i:
+                odo = dict(kind=RelativeKind.ODOMETRY, from_id=i - 1, to_id=i, T_from_to=step, covariance=cov)
+                b.submit(RelativePose(source="fe", seq=2 * i + 1, stamp_ns=i + 1, robot="r1", **odo))
+            b.commit()
+            first = b.summary(error_max_age_s=60.0)
+        assert len(calls) == 1 and first["error_graph_version"] < b.core.version  # one estimate for three queries
+        exact = b.summary()
+        assert len(calls) == 2 and exact["error_graph_version"] == b.core.version
+    finally:
+        b.close()
