@@ -237,18 +237,19 @@ def test_an_odometry_stream_with_priors_ends_as_the_same_graph_as_the_same_poses
     def publish(ros):
         odo, gnss = RosPublisher(ros, "/r1/odom", ODOMETRY), RosPublisher(ros, "/r1/gnss", POSE_COV)
         time.sleep(0.5)  # new publishers reach the bridge's subscriptions (rmw_zenoh's are no different)
+        odo.pub.put(b"\x00\x01\x00\x00 not an Odometry")  # refused with a reason; the stream goes on
         for i, (s, M) in enumerate(zip(stamps, poses, strict=True)):
             if i in prior_at:  # a fix at this stamp
                 gnss.put(pose_prior(s, M), s)
             odo.put(odometry(s, M), s)
 
-    publish.count = len(poses) + len(prior_at)
+    publish.count = 1 + len(poses) + len(prior_at)
     ros_run, native_run = tmp_path / "ros", tmp_path / "native"
     # Both at once: a port just closed can come back from free_port() while its connections linger.
     ros_backend, native_backend = backend_process(ros_run), backend_process(native_run)
     stats = run_bridge(ros_backend.endpoint, cfg, publish)
     ros_backend.stop()  # the final refinement, then the session's files
-    assert stats["refused"] == 0 and stats["dropped"] == 0 and stats["priors"] == len(prior_at), stats
+    assert stats["refused"] == 1 and stats["dropped"] == 0 and stats["priors"] == len(prior_at), stats
     assert any("/MS/" in t and "%r1%odom" in t for t in stats["tokens"]), stats["tokens"]
 
     # The same poses sent natively: a keyframe past 2.5 m or 10 degrees, odometry between, each fix a prior on the
