@@ -37,7 +37,7 @@ from frontends.readers import _decode_image, _intrinsics_from_info
 from frontends.replay import PoseSource, ReplayConfig, Replayer
 from msn_backend import schema
 from msn_backend.config import Ros2Config, Ros2Input
-from msn_backend.ros2_bridge import TYPESTORE, endpoint_token, topic_key
+from msn_backend.rmw_zenoh import TYPESTORE, endpoint_token, topic_key
 from msn_backend.schema import Keyframe, PosePrior, RelativeKind, RelativePose
 
 log = logging.getLogger(__name__)

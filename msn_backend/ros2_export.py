@@ -27,7 +27,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from msn_backend.inspect import GraphView
-from msn_backend.ros2_bridge import (
+from msn_backend.rmw_zenoh import (
     CLOUD,
     TYPESTORE,
     T,

@@ -26,6 +26,7 @@ from frontends.ros2_inputs import (
     check_input,
     covariance_or,
 )
+from msn_backend import rmw_zenoh as rz
 from msn_backend import ros2_bridge as rb
 from msn_backend.config import Ros2Config, Ros2Input
 from msn_backend.inspect import load_run
@@ -34,7 +35,7 @@ from msn_backend.wire import client_config
 from tests.conftest import DATA, data_file
 
 pytestmark = pytest.mark.timeout(300)
-T = rb.T
+T = rz.T
 LIVING_ROOM = DATA / "rgbd" / "open3d_livingroom1_clean_micro"
 # ROS order [x, y, z, rx, ry, rz]: 1 cm, 1 mrad.
 ODOM_COV_ROS = np.diag([1e-4] * 3 + [1e-6] * 3)
@@ -43,7 +44,7 @@ GNSS_COV_ROS = np.diag([0.25] * 3 + [1e6] * 3)  # a GNSS fix: 0.5 m, no orientat
 
 def ros_pose(M: np.ndarray):
     p = pose_from_matrix(M)
-    return rb.ros_pose(np.array([*p.t, *p.q]))
+    return rz.ros_pose(np.array([*p.t, *p.q]))
 
 
 def odometry(stamp: int, M: np.ndarray, cov=ODOM_COV_ROS):
@@ -53,25 +54,25 @@ def odometry(stamp: int, M: np.ndarray, cov=ODOM_COV_ROS):
                                            angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)),
         covariance=np.zeros(36),
     )  # fmt: skip
-    return T[ODOMETRY](header=rb.ros_header(stamp, "r1/odom"), child_frame_id="r1/base_link", pose=pwc, twist=twist)
+    return T[ODOMETRY](header=rz.ros_header(stamp, "r1/odom"), child_frame_id="r1/base_link", pose=pwc, twist=twist)
 
 
 def pose_prior(stamp: int, M: np.ndarray):
     pwc = T["geometry_msgs/msg/PoseWithCovariance"](pose=ros_pose(M), covariance=GNSS_COV_ROS.ravel())
-    return T[POSE_COV](header=rb.ros_header(stamp, "map"), pose=pwc)
+    return T[POSE_COV](header=rz.ros_header(stamp, "map"), pose=pwc)
 
 
 def image(stamp: int, arr: np.ndarray, frame: str = "cam"):
     enc = {np.dtype(np.uint8): "rgb8", np.dtype(np.float32): "32FC1"}[arr.dtype]
     h, w = arr.shape[:2]
     step = w * arr.itemsize * (3 if arr.ndim == 3 else 1)
-    return T[IMAGE](header=rb.ros_header(stamp, frame), height=h, width=w, encoding=enc, is_bigendian=0, step=step,
+    return T[IMAGE](header=rz.ros_header(stamp, frame), height=h, width=w, encoding=enc, is_bigendian=0, step=step,
                     data=np.frombuffer(arr.tobytes(), np.uint8))  # fmt: skip
 
 
 def camera_info(stamp: int, k):
     return T[CAMERA_INFO](
-        header=rb.ros_header(stamp, "cam"), height=k.height, width=k.width, distortion_model="plumb_bob",
+        header=rz.ros_header(stamp, "cam"), height=k.height, width=k.width, distortion_model="plumb_bob",
         d=np.zeros(5), k=np.array([k.fx, 0, k.cx, 0, k.fy, k.cy, 0, 0, 1.0]), r=np.eye(3).ravel(),
         p=np.array([k.fx, 0, k.cx, 0, 0, k.fy, k.cy, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
         roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
@@ -100,9 +101,9 @@ def test_every_input_type_round_trips_through_rosbags_cdr(msgtype):
         IMAGE: lambda: image(7, np.arange(24, dtype=np.uint8).reshape(2, 4, 3)),
         CAMERA_INFO: lambda: camera_info(7, open_dataset(LIVING_ROOM, end=1)[0].intrinsics),
     }[msgtype]()
-    raw = rb.TYPESTORE.serialize_cdr(msg, msgtype)
+    raw = rz.TYPESTORE.serialize_cdr(msg, msgtype)
     assert raw[:4] == b"\x00\x01\x00\x00"
-    assert rb.TYPESTORE.serialize_cdr(rb.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
+    assert rz.TYPESTORE.serialize_cdr(rz.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
 
 
 def test_odometry_makes_keyframes_by_distance_and_angle_with_the_message_covariance_in_gtsam_order():
@@ -192,14 +193,14 @@ class RosPublisher:
     def __init__(self, session: zenoh.Session, topic: str, msgtype: str):
         self.msgtype, self.seq = msgtype, 0
         self.pub = session.declare_publisher(
-            rb.topic_key(0, topic, msgtype), congestion_control=zenoh.CongestionControl.BLOCK
+            rz.topic_key(0, topic, msgtype), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.gid = bytes(range(16))
 
     def put(self, msg, stamp: int) -> None:
         self.seq += 1
         att = struct.pack("<qqB", self.seq, stamp, 16) + self.gid
-        self.pub.put(bytes(rb.TYPESTORE.serialize_cdr(msg, self.msgtype)), attachment=att)
+        self.pub.put(bytes(rz.TYPESTORE.serialize_cdr(msg, self.msgtype)), attachment=att)
 
 
 def run_bridge(endpoint: str, cfg: Ros2Config, publish) -> dict:
@@ -210,7 +211,7 @@ def run_bridge(endpoint: str, cfg: Ros2Config, publish) -> dict:
     bridge = rb.Ros2Bridge(session, cfg, connect=[endpoint])
     try:
         time.sleep(0.5)  # the subscriptions reach the router
-        tokens = [str(r.ok.key_expr) for r in ros.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
+        tokens = [str(r.ok.key_expr) for r in ros.liveliness().get(f"{rz.LIVELINESS}/0/**", timeout=5) if r.ok]
         publish(ros)
         (robot,) = bridge.inputs.robots
         deadline = time.monotonic() + 60

@@ -162,13 +162,14 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
     assert bad.err is not None and "scale" in json.loads(bad.err.payload.to_string())["error"]
 
     # The ROS 2 bridge publishes it as a PointCloud2 on <ns>/map.
+    from msn_backend import rmw_zenoh as rz
     from msn_backend import ros2_bridge as rb
     from msn_backend.config import Ros2Config
 
     got = []
     ros = zenoh.open(client_config([backend.endpoint]))  # client mode, loopback endpoint, scouting off
     session = zenoh.open(client_config([backend.endpoint]))
-    sub = ros.declare_subscriber(rb.topic_key(0, "/msn/map", rb.CLOUD), lambda smp: got.append(smp.payload.to_bytes()))
+    sub = ros.declare_subscriber(rz.topic_key(0, "/msn/map", rz.CLOUD), lambda smp: got.append(smp.payload.to_bytes()))
     bridge = rb.Ros2Bridge(session, Ros2Config(cloud_period_s=0.0, cloud_scale=0.5))
     try:
         time.sleep(0.5)
@@ -181,7 +182,7 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
         sub.undeclare()
         session.close()
         ros.close()
-    msg = rb.TYPESTORE.deserialize_cdr(got[-1], rb.CLOUD)
+    msg = rz.TYPESTORE.deserialize_cdr(got[-1], rz.CLOUD)
     assert sent > 0 and msg.width == sent and msg.header.frame_id == "map" and len(msg.data) == 16 * sent
 
     # The exported MCAP holds the same cloud, from the submaps the mapping node saved at shutdown.
@@ -191,7 +192,7 @@ def test_keyframes_over_the_wire_make_submaps_that_follow_a_loop_closure(backend
     backend.stop()
     summary = export_mcap(load_run(backend.run_dir), tmp_path / "session.mcap", cloud_scale=0.5)
     assert summary["messages"]["/msn/map"] == 1
-    with AnyReader([tmp_path / "session.mcap"], default_typestore=rb.TYPESTORE) as reader:
+    with AnyReader([tmp_path / "session.mcap"], default_typestore=rz.TYPESTORE) as reader:
         (exported,) = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/msn/map"]
     xyz = np.frombuffer(bytes(exported.data), dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])["xyz"]
     live = np.frombuffer(bytes(msg.data), dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])["xyz"]

@@ -14,7 +14,7 @@ import zenoh
 
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
-from msn_backend import ros2_bridge as rb
+from msn_backend import rmw_zenoh as rz
 from msn_backend.launch import BackendProcess, free_port
 from msn_backend.wire import client_config
 from tests.conftest import data_file
@@ -24,42 +24,42 @@ ENCAPSULATION = b"\x00\x01\x00\x00"
 
 def test_keys_and_tokens_follow_the_contract():
     # The page's own example.
-    assert rb.topic_key(0, "/robot/pose", "geometry_msgs/msg/PoseStamped") == (
+    assert rz.topic_key(0, "/robot/pose", "geometry_msgs/msg/PoseStamped") == (
         "0/robot/pose/geometry_msgs::msg::dds_::PoseStamped_/"
         "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
     )
-    assert rb.qos(10) == "::,10:,:,:,," and rb.qos(42) == "::,:,:,:,,"
-    assert rb.mangle("/msn/r1/path") == "%msn%r1%path" and rb.mangle("") == "%"
-    att = rb.attachment(7, 123, bytes(range(16)))
+    assert rz.qos(10) == "::,10:,:,:,," and rz.qos(42) == "::,:,:,:,,"
+    assert rz.mangle("/msn/r1/path") == "%msn%r1%path" and rz.mangle("") == "%"
+    att = rz.attachment(7, 123, bytes(range(16)))
     assert len(att) == 33 and struct.unpack_from("<qqB", att) == (7, 123, 16) and att[17:] == bytes(range(16))
     with pytest.raises(ValueError):
-        rb.attachment(1, 1, b"short")
-    tok = rb.publisher_token(3, "abc", 0, 5, "/msn", "msn_backend", "/msn/r1/path", rb.PATH, 10)
+        rz.attachment(1, 1, b"short")
+    tok = rz.publisher_token(3, "abc", 0, 5, "/msn", "msn_backend", "/msn/r1/path", rz.PATH, 10)
     parts = tok.split("/")
     assert parts[:6] == ["@ros2_lv", "3", "abc", "0", "5", "MP"]
     assert parts[6:10] == ["%", "%msn", "msn_backend", "%msn%r1%path"]
-    assert parts[10] == "nav_msgs::msg::dds_::Path_" and parts[11].startswith("RIHS01_") and parts[12] == rb.qos(10)
+    assert parts[10] == "nav_msgs::msg::dds_::Path_" and parts[11].startswith("RIHS01_") and parts[12] == rz.qos(10)
 
 
-@pytest.mark.parametrize("msgtype", [rb.PATH, rb.POSE, rb.TF, rb.MARKERS, rb.CLOUD])
+@pytest.mark.parametrize("msgtype", [rz.PATH, rz.POSE, rz.TF, rz.MARKERS, rz.CLOUD])
 def test_every_type_round_trips_through_rosbags_cdr(msgtype):
     row = np.array([1.0, 2.0, 3.0, 0.0, 0.0, np.sin(0.2), np.cos(0.2)])
     pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]])
     msg = {
-        rb.PATH: lambda: rb.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
-        rb.POSE: lambda: rb.T[rb.POSE](header=rb.ros_header(5, "map"), pose=rb.ros_pose(row)),
-        rb.TF: lambda: rb.map_odom_msg(5, "r1", row, row),
-        rb.MARKERS: lambda: rb.loops_msg(5, [row, row + 1], []),
-        rb.CLOUD: lambda: rb.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8)),
+        rz.PATH: lambda: rz.path_msg([10, 20], [row, row + [1, 0, 0, 0, 0, 0, 0]]),
+        rz.POSE: lambda: rz.T[rz.POSE](header=rz.ros_header(5, "map"), pose=rz.ros_pose(row)),
+        rz.TF: lambda: rz.map_odom_msg(5, "r1", row, row),
+        rz.MARKERS: lambda: rz.loops_msg(5, [row, row + 1], []),
+        rz.CLOUD: lambda: rz.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8)),
     }[msgtype]()
-    raw = rb.TYPESTORE.serialize_cdr(msg, msgtype)
+    raw = rz.TYPESTORE.serialize_cdr(msg, msgtype)
     assert raw[:4] == ENCAPSULATION
-    assert rb.TYPESTORE.serialize_cdr(rb.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
+    assert rz.TYPESTORE.serialize_cdr(rz.TYPESTORE.deserialize_cdr(raw, msgtype), msgtype) == raw
 
 
 def test_the_cloud_is_x_y_z_and_packed_rgb_as_pcl_reads_it():
     pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]], np.float32)
-    msg = rb.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8))
+    msg = rz.cloud_msg(5, pts, np.array([[255, 0, 10], [1, 2, 3]], np.uint8))
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 2, 16, 32)
     assert [(f.name, f.offset, f.datatype) for f in msg.fields] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7),
                                                                      ("rgb", 12, 7)]  # fmt: skip
@@ -122,16 +122,16 @@ def parse_tf(raw: bytes) -> list[tuple[str, str]]:
 
 
 def accepted_points(raw: bytes) -> int:
-    markers = rb.TYPESTORE.deserialize_cdr(raw, rb.MARKERS).markers
+    markers = rz.TYPESTORE.deserialize_cdr(raw, rz.MARKERS).markers
     return sum(len(m.points) for m in markers if m.ns == "accepted")
 
 
 def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_path):
     graph = read_pose_graph(data_file("posegraphs/tinyGrid3D/tinyGrid3D.g2o"))
     n = len(graph.pose_ids)
-    path_key = f"0/msn/robot/path/nav_msgs::msg::dds_::Path_/{rb.TYPESTORE.hash_rihs01('nav_msgs/msg/Path')}"
-    tf_key = f"0/tf/tf2_msgs::msg::dds_::TFMessage_/{rb.TYPESTORE.hash_rihs01('tf2_msgs/msg/TFMessage')}"
-    loops_key = rb.topic_key(0, "/msn/loops", rb.MARKERS)
+    path_key = f"0/msn/robot/path/nav_msgs::msg::dds_::Path_/{rz.TYPESTORE.hash_rihs01('nav_msgs/msg/Path')}"
+    tf_key = f"0/tf/tf2_msgs::msg::dds_::TFMessage_/{rz.TYPESTORE.hash_rihs01('tf2_msgs/msg/TFMessage')}"
+    loops_key = rz.topic_key(0, "/msn/loops", rz.MARKERS)
     paths: list[tuple[bytes, bytes]] = []
     tfs: list[bytes] = []
     loops: list[bytes] = []
@@ -143,7 +143,7 @@ def test_a_ros_subscriber_sees_the_path_tf_and_loops_while_serve_ros2_runs(tmp_p
             done.set()
 
     def tokens(session) -> list[str]:
-        return [str(r.ok.key_expr) for r in session.liveliness().get(f"{rb.LIVELINESS}/0/**", timeout=5) if r.ok]
+        return [str(r.ok.key_expr) for r in session.liveliness().get(f"{rz.LIVELINESS}/0/**", timeout=5) if r.ok]
 
     with BackendProcess(tmp_path / "run", free_port(), extra_args=["--ros2"]) as backend:
         assert f"msn-backend listening on {backend.endpoint} (insecure)" in backend.output()
