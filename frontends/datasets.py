@@ -33,8 +33,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from factors.builders import quaternions_xyzw
-from msn_backend.schema import Intrinsics, Keyframe, Pose
+from msn_backend.geometry import pose_from_matrix
+from msn_backend.imaging import (
+    JPEG_QUALITY,
+    encode_depth_png,
+    encode_rgb_jpeg,
+    scale_intrinsics,
+)
+from msn_backend.schema import Intrinsics, Keyframe
 
 PRIMESENSE = Intrinsics(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
 """PrimeSense/Kinect v1 default intrinsics, used by Redwood, ICL-NUIM and Open3D's sample data."""
@@ -49,7 +55,6 @@ RIGID_TOL = 1e-4
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 _RGB_DIRS = ("image", "color", "rgb")
 _DEPTH_DIRS = ("depth",)
-_JPEG_QUALITY = 95
 
 
 class PixelConvention(enum.Enum):
@@ -145,40 +150,6 @@ def _check_rigid(T: np.ndarray, where: str, tol: float) -> None:
         raise ValueError(f"{where}: rotation is a reflection (det < 0)")
 
 
-def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion [qx, qy, qz, qw] with qw >= 0, of the rotation nearest to ``R``.
-
-    The SVD projection absorbs print rounding; the conversion itself is the shared Shepperd one, stable near 180
-    degrees.
-    """
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
-    return quaternions_xyzw(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt)[0]
-
-
-def rotation_from_quaternion(q: np.ndarray | list[float]) -> np.ndarray:
-    """3x3 rotation of a quaternion [qx, qy, qz, qw] (normalised first)."""
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def pose_from_matrix(T: np.ndarray) -> Pose:
-    """4x4 rigid transform -> :class:`schema.Pose` (translation + unit quaternion [qx, qy, qz, qw])."""
-    return Pose(t=[float(v) for v in T[:3, 3]], q=[float(v) for v in quaternion_from_rotation(T[:3, :3])])
-
-
-def matrix_from_pose(pose: Pose) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation_from_quaternion(pose.q)
-    T[:3, 3] = pose.t
-    return T
-
-
 def backproject(intrinsics: Intrinsics, uv: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
     """(N, 3) camera-frame points of pixels ``uv`` (N, 2; OpenCV pixel convention) at camera-z depths (N,)."""
     uv = np.asarray(uv, dtype=float)
@@ -186,23 +157,6 @@ def backproject(intrinsics: Intrinsics, uv: np.ndarray, depth_m: np.ndarray) -> 
     x = (uv[:, 0] - intrinsics.cx) / intrinsics.fx * z
     y = (uv[:, 1] - intrinsics.cy) / intrinsics.fy * z
     return np.stack([x, y, z], axis=1)
-
-
-def scale_intrinsics(intrinsics: Intrinsics, width: int, height: int) -> Intrinsics:
-    """Intrinsics of the same camera resampled to ``width`` x ``height``.
-
-    Pixel edges scale, pixel centres do not: with the OpenCV convention the image spans [-0.5, W - 0.5], so
-    ``cx' = (cx + 0.5) * s - 0.5`` (plain ``cx * s`` is off by ``(1 - s) / 2`` new pixels).
-    """
-    sx, sy = width / intrinsics.width, height / intrinsics.height
-    return Intrinsics(
-        fx=intrinsics.fx * sx,
-        fy=intrinsics.fy * sy,
-        cx=(intrinsics.cx + 0.5) * sx - 0.5,
-        cy=(intrinsics.cy + 0.5) * sy - 0.5,
-        width=width,
-        height=height,
-    )
 
 
 def downscaled(frame: Frame, width: int, height: int) -> Frame:
@@ -251,40 +205,6 @@ def _read_depth(path: Path, depth_scale: float) -> np.ndarray:
     return raw.astype(np.float32) / np.float32(depth_scale)
 
 
-def encode_rgb_jpeg(rgb: np.ndarray, quality: int = _JPEG_QUALITY) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def encode_depth_png(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
-    """16-bit PNG of ``round(depth * scale)``; invalid (NaN, Inf, <= 0) becomes 0, beyond 65535 / scale is clipped."""
-    d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64) * scale, nan=0.0, posinf=0.0, neginf=0.0)
-    ok, buf = cv2.imencode(".png", np.clip(np.rint(d), 0, 65535).astype(np.uint16))
-    if not ok:
-        raise ValueError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def decode_rgb(data: bytes) -> np.ndarray:
-    """JPEG/PNG bytes -> (H, W, 3) uint8 RGB."""
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if bgr is None:
-        raise ValueError(f"cannot decode {len(data)} bytes as an image")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def decode_depth_png(data: bytes, scale: float = 1000.0) -> np.ndarray:
-    """16-bit PNG bytes -> (H, W) float32 metres (0 stays 0, i.e. invalid)."""
-    raw = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"cannot decode {len(data)} bytes as a PNG")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"depth PNG must be single-channel 16-bit, got {raw.dtype} with shape {raw.shape}")
-    return raw.astype(np.float32) / np.float32(scale)
-
-
 def keyframe_from_frame(
     frame: Frame,
     robot: str,
@@ -292,7 +212,7 @@ def keyframe_from_frame(
     seq: int,
     kf_id: int,
     *,
-    jpeg_quality: int = _JPEG_QUALITY,
+    jpeg_quality: int = JPEG_QUALITY,
 ) -> Keyframe:
     """A wire :class:`schema.Keyframe`: JPEG colour, 16-bit PNG depth in millimetres, pose and intrinsics.
 

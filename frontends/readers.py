@@ -31,16 +31,9 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
-from frontends.datasets import (
-    PRIMESENSE,
-    Frame,
-    NerfTransforms,
-    RGBDFolder,
-    StereoView,
-    _FrameSequence,
-    rotation_from_quaternion,
-)
+from frontends.datasets import PRIMESENSE, Frame, NerfTransforms, RGBDFolder, StereoView, _FrameSequence
 from frontends.datasets import _read_depth as read_depth_png
+from msn_backend.geometry import rotation_from_quaternion
 from msn_backend.schema import Intrinsics
 
 TUM_MAX_DT_S = 0.02
@@ -901,7 +894,7 @@ def open_dataset(
 def reference_tum(seq: FrameSequence) -> tuple[str, int]:
     """The reference poses of ``seq`` as TUM lines (``stamp tx ty tz qx qy qz qw``, seconds) and how many frames
     had none; the stamps are the frames' own, so a keyframe estimate associates with them by stamp."""
-    from frontends.datasets import quaternion_from_rotation
+    from msn_backend.geometry import quaternion_from_rotation
 
     lines, missing = [], 0
     for i in range(len(seq)):

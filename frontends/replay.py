@@ -18,9 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from frontends.client import BackendClient
-from frontends.datasets import Frame, keyframe_from_frame, pose_from_matrix
+from frontends.datasets import Frame, keyframe_from_frame
 from frontends.stereo import with_stereo_depth
 from frontends.tracking import Tracker, TrackerConfig
+from msn_backend.geometry import pose_from_matrix
 from msn_backend.schema import PoseUpdate, RelativeKind, RelativePose
 
 

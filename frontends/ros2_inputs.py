@@ -32,11 +32,12 @@ import zenoh
 
 from factors.covariance import ros_to_gtsam
 from frontends.client import BackendClient
-from frontends.datasets import Frame, pose_from_matrix, rotation_from_quaternion
+from frontends.datasets import Frame
 from frontends.readers import _decode_image, _intrinsics_from_info
 from frontends.replay import PoseSource, ReplayConfig, Replayer
 from msn_backend import schema
 from msn_backend.config import Ros2Config, Ros2Input
+from msn_backend.geometry import pose_from_matrix, rotation_from_quaternion
 from msn_backend.rmw_zenoh import TYPESTORE, endpoint_token, topic_key
 from msn_backend.schema import Keyframe, PosePrior, RelativeKind, RelativePose
 

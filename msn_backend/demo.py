@@ -12,9 +12,10 @@ import numpy as np
 
 from factors.builders import pose3_from_array
 from frontends.cli import progress_bar
-from frontends.datasets import downscaled, pose_from_matrix
+from frontends.datasets import downscaled
 from frontends.graph_stream import stream_to_backend
 from msn_backend.config import Config, Initialization
+from msn_backend.geometry import pose_from_matrix
 from msn_backend.graph.refine import arrays_to_values, refine
 from msn_backend.inspect import load_session_graph, summarize
 from msn_backend.launch import BackendProcess, free_port

@@ -25,9 +25,10 @@ import torch
 import zenoh
 
 from factors.builders import pose3_from_array
-from frontends.datasets import decode_depth_png, decode_rgb, matrix_from_pose, scale_intrinsics
 from msn_backend import schema
 from msn_backend.config import Config
+from msn_backend.geometry import matrix_from_pose
+from msn_backend.imaging import decode_depth_png, decode_rgb, scale_intrinsics
 from msn_backend.schema import (
     Event,
     EventKind,

@@ -6,8 +6,6 @@ anything below them."""
 import ast
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parent.parent
 OURS = ("msn_backend", "factors", "frontends")
 
@@ -15,6 +13,8 @@ VOCABULARY = {
     "msn_backend",  # the package root: lazy names only (see its __init__)
     "msn_backend.schema",
     "msn_backend.errors",
+    "msn_backend.geometry",
+    "msn_backend.imaging",
     "msn_backend.wire",
     "msn_backend.security",  # the wire's identities (TLS files)
     "msn_backend.config",
@@ -27,12 +27,6 @@ CORE = ("msn_backend.graph", "msn_backend.loops", "msn_backend.submaps")
 OUTER = ("msn_backend.storage", "msn_backend.service", "msn_backend.wire", "msn_backend.mapping_node",
          "msn_backend.cli", "msn_backend.bench", "frontends", "zenoh")  # fmt: skip
 """What the core must not reach: files, the network, the processes around it."""
-
-KNOWN_DEBT = {
-    ("msn_backend.mapping_node", "frontends.datasets"): "image decoding; STYLE §4 moves it to msn_backend.imaging",
-}
-"""Imports against the rules that are still there, each with what removes it. The test fails when one goes away
-too, so that the list only shrinks."""
 
 
 def module_name(path: Path) -> str:
@@ -93,11 +87,5 @@ def test_the_scan_sees_the_imports_it_judges():
 
 
 def test_imports_point_down_the_layers():
-    bad = violations()
-    new = sorted(bad - KNOWN_DEBT.keys())
-    assert not new, f"imports against STYLE §4's direction: {new}"
-
-
-@pytest.mark.parametrize("pair", sorted(KNOWN_DEBT))
-def test_known_debt_is_still_there(pair):
-    assert pair in violations(), f"{pair} is gone: take it off KNOWN_DEBT"
+    bad = sorted(violations())
+    assert not bad, f"imports against STYLE §4's direction: {bad}"

@@ -109,7 +109,7 @@ def _thumbnails(view: GraphView, max_count: int = MAX_THUMBNAILS, width: int = T
         return []
     import cv2
 
-    from frontends.datasets import decode_rgb, scale_intrinsics
+    from msn_backend.imaging import decode_rgb, scale_intrinsics
 
     try:
         keyframes = view.keyframe_messages()

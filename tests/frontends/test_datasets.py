@@ -19,17 +19,13 @@ from frontends.datasets import (
     PixelConvention,
     RGBDFolder,
     backproject,
-    decode_depth_png,
-    decode_rgb,
     downscaled,
     keyframe_from_frame,
-    matrix_from_pose,
-    quaternion_from_rotation,
     read_log_trajectory,
-    rotation_from_quaternion,
-    scale_intrinsics,
 )
 from msn_backend import schema
+from msn_backend.geometry import matrix_from_pose, quaternion_from_rotation, rotation_from_quaternion
+from msn_backend.imaging import decode_depth_png, decode_rgb, scale_intrinsics
 from msn_backend.schema import Intrinsics
 from tests.conftest import data_file
 

@@ -11,7 +11,6 @@ import zenoh
 
 from factors.covariance import ros_to_gtsam
 from frontends.client import BackendClient
-from frontends.datasets import pose_from_matrix
 from frontends.readers import open_dataset
 from frontends.replay import PoseSource, ReplayConfig, Replayer
 from frontends.ros2_inputs import (
@@ -29,6 +28,7 @@ from frontends.ros2_inputs import (
 from msn_backend import rmw_zenoh as rz
 from msn_backend import ros2_bridge as rb
 from msn_backend.config import Ros2Config, Ros2Input
+from msn_backend.geometry import pose_from_matrix
 from msn_backend.inspect import load_run
 from msn_backend.schema import Keyframe, PosePrior, RelativeKind, RelativePose
 from msn_backend.wire import client_config

@@ -365,8 +365,8 @@ def test_keyframes_score_against_the_trajectory_file_per_frame_by_stamp(sim05, t
     from evo.core.trajectory import PoseTrajectory3D
     from evo.tools import file_interface
 
-    from frontends.datasets import matrix_from_pose
     from msn_backend.evaluation import Metric, evaluate
+    from msn_backend.geometry import matrix_from_pose
 
     kfs = [b[0] for b in sim05.batches()]
     est = tmp_path / "est.tum"

@@ -260,7 +260,7 @@ def test_final_refinement_is_applied_whenever_it_is_better(cfg):
 
 def image_kf(seq, kf_id, x, robot="r1"):
     """A keyframe with a (tiny) image: it takes part in submap allocation."""
-    from frontends.datasets import encode_rgb_jpeg
+    from msn_backend.imaging import encode_rgb_jpeg
 
     k = schema.Intrinsics(fx=2.0, fy=2.0, cx=4.0, cy=3.0, width=8, height=6)
     rgb = encode_rgb_jpeg(np.full((6, 8, 3), 128, np.uint8))

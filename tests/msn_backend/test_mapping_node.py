@@ -16,8 +16,9 @@ from rosbags.highlevel import AnyReader
 
 from factors.builders import pose3_from_msg
 from frontends.client import BackendClient
-from frontends.datasets import RGBDFolder, downscaled, keyframe_from_frame, pose_from_matrix
+from frontends.datasets import RGBDFolder, downscaled, keyframe_from_frame
 from msn_backend import schema
+from msn_backend.geometry import pose_from_matrix
 from msn_backend.schema import EventKind, MapCloud, RelativeKind, RelativePose, RenderReply, RenderRequest
 from msn_backend.storage.session import Snapshot
 from msn_backend.wire import client_config, query

@@ -7,9 +7,9 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from frontends.datasets import encode_rgb_jpeg
 from msn_backend import schema
 from msn_backend.backend import Backend
+from msn_backend.imaging import encode_rgb_jpeg
 from msn_backend.inspect import load_run
 from msn_backend.ros2_export import export_mcap
 from msn_backend.schema import Keyframe, Pose, RelativeKind, RelativePose
