@@ -50,6 +50,7 @@ from msn_backend.graph.refine import (
 from msn_backend.loops import consistency, gates
 from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
 from msn_backend.loops.verify import FeatureSet
+from msn_backend.node.intake import Seen, SeqLedger
 from msn_backend.schema import (
     Event,
     EventKind,
@@ -74,8 +75,6 @@ from msn_backend.submaps.allocation import AllocationReason, Allocator
 
 log = logging.getLogger(__name__)
 
-DIGEST_WINDOW = 100_000
-"""Seqs per source below the ack point whose content is still compared on a re-send."""
 WORKER_CHECK_INTERVAL_S = 0.01
 """Commits closer together than this share one look at the refinement worker (a pipe poll per commit would
 cost a fast stream more than its updates)."""
@@ -122,26 +121,6 @@ class KeyframeState:
     """The submap this keyframe opens (its anchor), decided when it is validated."""
     intrinsics: schema.Intrinsics | None = None
     """Only until the submap allocator has seen it (keyframes with images)."""
-
-
-class SeqTracker:
-    """Per-source de-duplication and the highest contiguous sequence number (what an ack covers)."""
-
-    def __init__(self) -> None:
-        self.contiguous: dict[str, int] = {}
-        self._above: dict[str, set[int]] = {}
-
-    def seen(self, source: str, seq: int) -> bool:
-        return seq <= self.contiguous.get(source, -1) or seq in self._above.get(source, ())
-
-    def add(self, source: str, seq: int) -> None:
-        above = self._above.setdefault(source, set())
-        above.add(seq)
-        c = self.contiguous.get(source, -1)
-        while c + 1 in above:
-            c += 1
-            above.discard(c)
-        self.contiguous[source] = c
 
 
 @dataclass
@@ -196,19 +175,15 @@ class Backend:
         self.keyframes: dict[tuple[str, int], KeyframeState] = {}
         self.final_attempts: dict[str, str] = {}
         """Each start of the final refinement: its error, or why it failed (see ``refine_graph``)."""
-        self.seqs = SeqTracker()
+        self.seqs = SeqLedger()
         self.stats = Stats()
         self.events: deque[Event] = deque(maxlen=10_000)
         self.on_event: Callable[[Event], None] | None = None
         self.latency = LatencySketch()
         """Update latencies (percentiles in fixed memory)."""
         self._next_record_id = 0
-        # Per source, seq -> crc32 of the accepted message, to tell an exact re-send from a reused seq. Kept for
-        # the last DIGEST_WINDOW seqs below the ack point, so memory stays bounded on long sessions.
         self._error_cache: tuple[int, float, float] = (-1, 0.0, -math.inf)
         """(graph version, measured error, when) of the last error :meth:`summary` computed."""
-        self._digests: dict[str, dict[int, int]] = {}
-        self._digests_pruned: dict[str, int] = {}
         self.sources: dict[str, str] = {}
         """Every source seen, with the robot it speaks for (where its acks go)."""
         self.owners: dict[str, str] = {}
@@ -420,8 +395,9 @@ class Backend:
             msg = schema.canonical(msg)
             raw = schema.encode(msg)
         digest = zlib.crc32(raw)
-        if self.seqs.seen(msg.source, msg.seq):
-            if self._digests.get(msg.source, {}).get(msg.seq, digest) != digest:
+        seen = self.seqs.check(msg.source, msg.seq, digest)
+        if seen is not Seen.NEW:
+            if seen is Seen.CONFLICT:
                 exc = InputRejected(
                     msg, "seq", f"seq {msg.seq} of {msg.source} was already used by a different message"
                 )
@@ -459,8 +435,7 @@ class Backend:
         """The state a journaled message changes. Nothing here may refuse it (see :meth:`submit`)."""
         if self._waiting_for_keyframe:
             self._waiting_for_keyframe.pop((msg.source, msg.seq), None)
-        self.seqs.add(msg.source, msg.seq)
-        self._remember(msg.source, msg.seq, digest)
+        self.seqs.record(msg.source, msg.seq, digest)
         self.sources.setdefault(msg.source, msg.robot)
         if keyframe is not None:
             self.keys.label(keyframe.robot)  # a new robot's label, now that its first keyframe is in
@@ -513,8 +488,7 @@ class Backend:
     def _apply_refusal(self, entry: RefusalEntry) -> None:
         if entry.keyframe_id >= 0:
             self._refused_keyframes.setdefault((entry.robot, entry.keyframe_id), f"{entry.source}#{entry.seq}")
-        self.seqs.add(entry.source, entry.seq)
-        self._remember(entry.source, entry.seq, entry.digest)
+        self.seqs.record(entry.source, entry.seq, entry.digest)
         self.sources.setdefault(entry.source, entry.robot)
 
     def _emit_refusal(self, msg: schema.InboundMessage, exc: Exception) -> None:
@@ -691,16 +665,6 @@ class Backend:
                 to_robot=lp.robot_to,
                 **{k: float(v) for k, v in lp.numbers.items()},
             )
-
-    def _remember(self, source: str, seq: int, digest: int) -> None:
-        digests = self._digests.setdefault(source, {})
-        digests[seq] = digest
-        limit = self.seqs.contiguous.get(source, -1) - DIGEST_WINDOW
-        pruned = self._digests_pruned.get(source, -1)
-        while pruned < limit:
-            pruned += 1
-            digests.pop(pruned, None)
-        self._digests_pruned[source] = pruned
 
     def _kf(self, msg: object, robot: str, kf_id: int, field: str) -> KeyframeState:
         kf = self.keyframes.get((robot, kf_id))

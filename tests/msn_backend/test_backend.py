@@ -204,14 +204,12 @@ def test_replayed_messages_are_acknowledged_after_resume(cfg, tmp_path):
     resumed.close()
 
 
-def test_reuse_detection_memory_is_bounded(cfg, monkeypatch):
-    import msn_backend.backend as backend_module
-
-    monkeypatch.setattr(backend_module, "DIGEST_WINDOW", 5)
+def test_reuse_detection_memory_is_bounded(cfg):
     b = Backend.create(cfg, None, workers=False)
+    b.seqs.window = 5
     for i in range(40):
         b.submit(kf(i, i, x=float(i)))
-    assert len(b._digests["fe-r1"]) <= 6
+    assert b.seqs.digests_held("fe-r1") <= 6
     with pytest.raises(InputRejected, match="different message"):
         b.submit(kf(38, 99, x=9.0))  # inside the window: still compared
     assert b.submit(kf(2, 77)) is SubmitStatus.DUPLICATE  # long acknowledged: a plain duplicate
