@@ -22,16 +22,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import msgspec
-import numpy as np
 import zenoh
 
-from factors.builders import array_from_pose3, msg_from_pose3, pose_rows
-from factors.keys import POSE_CHR, SUBMAP_CHR
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config, load_config
 from msn_backend.errors import first_line
-from msn_backend.schema import Ack, Array, Event, EventKind, PoseUpdate, SchemaError, SubmapAnchors
+from msn_backend.node import outputs
+from msn_backend.schema import Ack, Event, EventKind, SchemaError
 from msn_backend.storage.session import CONFIG
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
 
@@ -341,43 +339,9 @@ class GraphNode:
         self._publish_keys(changes.version, keys)
 
     def _publish_keys(self, version: int, keys: list[int]) -> None:
-        """The estimates of ``keys``, as SubmapAnchors and PoseUpdates per robot (numpy all through: after a loop
-        closure ``keys`` is the whole map)."""
-        kinds, labels, indices = self.backend.keys.split_codes(keys)
-        # Anchors first: the mapping node assigns a keyframe to its submap when the keyframe's pose arrives.
-        submap = kinds == ord(SUBMAP_CHR)
-        if submap.any():
-            self._publish_anchors(version, labels[submap], indices[submap])
-        pose = kinds == ord(POSE_CHR)
-        if pose.any():
-            self._publish_pose_rows(version, np.asarray(keys, dtype=np.uint64)[pose], labels[pose], indices[pose])
-
-    def _publish_pose_rows(self, version: int, keys: np.ndarray, labels: np.ndarray, indices: np.ndarray) -> None:
-        core = self.backend.core
-        if 8 * len(keys) < core.num_keys:  # a few poses: ask iSAM2 for just those
-            rows = np.array([array_from_pose3(core.pose(int(k))) for k in keys])
-        else:  # most of the map moved (a loop closure): one vectorized pass over the estimate
-            all_keys, all_rows = pose_rows(core.estimate())
-            rows = all_rows[np.searchsorted(np.asarray(all_keys, dtype=np.uint64), keys)]
-        for label in np.unique(labels).tolist():
-            mine = labels == label
-            robot = self.backend.keys.robot_of_code(label)
-            msg = PoseUpdate(
-                graph_version=version, robot=robot, ids=indices[mine].tolist(), poses=Array.from_numpy(rows[mine])
-            )
-            self._put(self.keys.out(robot, "poses"), msg)
-
-    def _publish_anchors(self, version: int, labels: np.ndarray, indices: np.ndarray) -> None:
-        core, anchors, scheme = self.backend.core, self.backend.submap_anchors, self.backend.keys
-        for label in np.unique(labels).tolist():
-            robot = scheme.robot_of_code(label)
-            ids = np.sort(indices[labels == label]).tolist()
-            poses = [msg_from_pose3(core.pose(scheme.submap(robot, i))) for i in ids]
-            anchor_ids = [anchors[(robot, i)] for i in ids]
-            msg = SubmapAnchors(
-                graph_version=version, robot=robot, submap_ids=ids, T_world_submap=poses, anchor_ids=anchor_ids
-            )
-            self._put(self.keys.out(robot, "submaps"), msg)
+        b = self.backend
+        for out in outputs.estimates(b.core, b.keys, b.submap_anchors, version, keys):
+            self._put(self.keys.out(out.robot, out.kind), out.msg)
 
     def _publish_acks(self, force: bool = False) -> None:
         # A source that re-sends what is acknowledged already (a restarted front-end, the same stream run

@@ -22,8 +22,8 @@ VOCABULARY = {
     "msn_backend.submaps.config",
     "msn_backend.rmw_zenoh",
 }
-CORE = ("msn_backend.graph", "msn_backend.loops", "msn_backend.submaps")
-"""Pure: geometry, factors, fields, rendering, losses, the graph and the loop pipeline."""
+CORE = ("msn_backend.graph", "msn_backend.loops", "msn_backend.submaps", "msn_backend.node")
+"""Pure: geometry, factors, fields, rendering, losses, the graph, the loop pipeline and the node's stages."""
 OUTER = ("msn_backend.storage", "msn_backend.service", "msn_backend.wire", "msn_backend.mapping_node",
          "msn_backend.cli", "msn_backend.bench", "frontends", "zenoh")  # fmt: skip
 """What the core must not reach: files, the network, the processes around it."""

@@ -1,6 +1,6 @@
 """The intake ledger alone: duplicates, reused seqs, the contiguous (ack) point and bounded digest memory."""
 
-from msn_backend.node.intake import SeqLedger, Seen
+from msn_backend.node.intake import Seen, SeqLedger
 
 
 def test_a_resend_is_a_duplicate_and_a_reused_seq_a_conflict():
