@@ -48,7 +48,8 @@ POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 QUEUE = 1024
-"""Samples waiting for a robot's worker; beyond it images are dropped first (counted and logged)."""
+"""Samples waiting for a robot's worker; beyond it new samples are dropped (counted and logged), as a KEEP_LAST
+subscription of that depth would."""
 MAX_WAITING = 64
 """Images, depth images or priors kept while waiting for their partner."""
 MAX_POSE_SAMPLES = 8192
