@@ -61,13 +61,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what != "load" and args.path is None:
         raise ValueError(f"bench {args.what} needs a path")
     if args.what == "load":
-        from msn_backend.bench import load
+        from benchmarks import load
 
         update, bar = progress_bar("front-ends")
         with bar:
             result = load.run(cfg, args.frontends, args.rate, args.duration_s, progress=update)
     elif args.what == "pgo":
-        from msn_backend.bench import pgo
+        from benchmarks import pgo
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
@@ -81,14 +81,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 best_known=args.best_known,
             )
     elif args.what == "mapping":
-        from msn_backend.bench import mapping
+        from benchmarks import mapping
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = mapping.run(args.path, budget_s=args.budget_s, cfg=cfg.submaps, progress=update)
     elif args.what == "loops":
+        from benchmarks import loops
         from frontends.sim import SimConfig, TrajectoryFormat
-        from msn_backend.bench import loops
 
         sim = SimConfig(lookalike_distance_m=tuple(args.lookalike_m), swap_loops=args.swap_loops)
         update, bar = progress_bar(Path(args.path).name)
@@ -97,7 +97,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 args.path, TrajectoryFormat(args.format), cfg, args.outliers, args.seed, sim, progress=update
             )
     elif args.what == "robust":
-        from msn_backend.bench import robust
+        from benchmarks import robust
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
@@ -112,13 +112,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 write=args.write,
             )
     elif args.what == "tracking":
-        from msn_backend.bench import tracking
+        from benchmarks import tracking
 
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = tracking.run(args.path, stride=args.stride, progress=update)
     else:
-        from msn_backend.bench import transport
+        from benchmarks import transport
 
         result = transport.run(args.path, cfg, repeat=args.repeat, tls=args.tls, ros2=args.ros2)
     _print_report(result, args.json)

@@ -109,9 +109,9 @@ def run_rgbd_demo(
     from frontends.readers import open_dataset
     from frontends.replay import ReplayConfig, replay
     from msn_backend import schema
-    from msn_backend.bench.mapping import psnr_db
     from msn_backend.evaluation import Alignment, Metric, PoseRelation, evaluate_paths
     from msn_backend.inspect import build_report, error_history, load_run
+    from msn_backend.submaps.losses import psnr_db
     from msn_backend.viz.rerun_recording import write_rrd
 
     run_dir = _fresh(run_dir, overwrite)

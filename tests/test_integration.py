@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from msn_backend.bench import pgo
+from benchmarks import pgo
 from tests.conftest import DATA, data_file
 
 

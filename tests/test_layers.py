@@ -1,13 +1,13 @@
 """The import direction of ``../shared/STYLE.md`` §4, read from the source (every import, also those inside
 functions): the vocabulary and ``factors`` import nothing above them, front-ends only the vocabulary, and the pure
-core neither Zenoh nor the outer layer. Outer layers (service, storage, tools, CLI, benchmarks) may import
-anything below them."""
+core neither Zenoh nor the outer layer, and nothing but the CLI's ``bench`` command the benchmarks. Outer layers
+(service, storage, tools, CLI) may import anything below them; benchmarks and tests sit on top."""
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-OURS = ("msn_backend", "factors", "frontends")
+OURS = ("msn_backend", "factors", "frontends", "benchmarks")
 
 VOCABULARY = {
     "msn_backend",  # the package root: lazy names only (see its __init__)
@@ -25,7 +25,7 @@ VOCABULARY = {
 CORE = ("msn_backend.graph", "msn_backend.loops", "msn_backend.submaps", "msn_backend.node")
 """Pure: geometry, factors, fields, rendering, losses, the graph, the loop pipeline and the node's stages."""
 OUTER = ("msn_backend.storage", "msn_backend.service", "msn_backend.wire", "msn_backend.mapping_node",
-         "msn_backend.cli", "msn_backend.bench", "frontends", "zenoh")  # fmt: skip
+         "msn_backend.cli", "benchmarks", "frontends", "zenoh")  # fmt: skip
 """What the core must not reach: files, the network, the processes around it."""
 
 
@@ -75,6 +75,8 @@ def violations() -> set[tuple[str, str]]:
                 ok = not within(dep, ("frontends",))
             else:
                 ok = True
+            if within(dep, ("benchmarks",)) and not within(module, ("benchmarks",)) and module != "msn_backend.cli":
+                ok = False  # benchmarks sit on top: only the CLI's `bench` command reaches them
             if not ok:
                 bad.add((module, dep))
     return bad

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -55,3 +57,10 @@ def distillation(
     if weights is None:
         return per_point.mean()
     return (weights * per_point).sum() / weights.sum().clamp_min(1e-12)
+
+
+def psnr_db(rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Peak signal-to-noise ratio (dB) of colours in [0, 1], over ``mask`` where given."""
+    err = (rgb - target) ** 2
+    mse = float(err[mask].mean()) if mask is not None else float(err.mean())
+    return 10.0 * math.log10(1.0 / max(mse, 1e-12))

@@ -10,6 +10,8 @@ import gtsam
 import numpy as np
 import pytest
 
+from benchmarks.loops import ate_m
+from benchmarks.tracking import track_frames
 from frontends.datasets import PRIMESENSE, RGBDFolder
 from frontends.tracking import (
     RelativeMeasurement,
@@ -20,8 +22,6 @@ from frontends.tracking import (
     stereo_depth_m,
     window_marginals,
 )
-from msn_backend.bench.loops import ate_m
-from msn_backend.bench.tracking import track_frames
 from msn_backend.schema import Array, PoseUpdate, RelativeKind, RelativePose, decode, encode
 from tests.conftest import DATA
 

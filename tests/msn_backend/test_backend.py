@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from evo.tools import file_interface
 
+from benchmarks.pgo import encoded_stream, feed
 from factors.builders import pose_rows
 from factors.records import FactorKind
 from msn_backend import backend as backend_module
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected, SubmitStatus
-from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.schema import EventKind, Keyframe, Pose, RelativeKind, RelativePose
 from tests.conftest import data_file
 

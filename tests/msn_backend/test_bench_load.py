@@ -2,7 +2,7 @@
 
 import pytest
 
-from msn_backend.bench import load
+from benchmarks import load
 
 pytestmark = pytest.mark.timeout(300)
 

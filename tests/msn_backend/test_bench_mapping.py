@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from msn_backend.bench import mapping
+from benchmarks import mapping
 from msn_backend.submaps.config import FieldConfig, MapperConfig
 from tests.conftest import DATA
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from benchmarks import pgo, robust
 from frontends.posegraph import read_pose_graph
-from msn_backend.bench import pgo, robust
 from msn_backend.cli import main
 from tests.conftest import data_file
 

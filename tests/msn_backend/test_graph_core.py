@@ -2,10 +2,10 @@ import gtsam
 import numpy as np
 import pytest
 
+from benchmarks.pgo import encoded_stream, feed
 from factors.builders import between_record, graph_from_records, msg_from_pose3, prior_record
 from factors.records import FactorKind, RobustKernelKind
 from msn_backend.backend import Backend
-from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.graph.core import GraphCore
 from tests.conftest import data_file
 

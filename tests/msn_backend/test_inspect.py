@@ -193,8 +193,8 @@ def test_live_inspect_through_the_graph_queryable(backend_process):
 
 def test_refinement_history_from_the_journal(cfg, tmp_path):
     """An applied batch refinement is journaled: the report lists it and the replayed history marks it."""
+    from benchmarks.pgo import encoded_stream, feed
     from msn_backend.backend import Backend
-    from msn_backend.bench.pgo import encoded_stream, feed
     from msn_backend.config import Initialization
     from msn_backend.graph.refine import refine, reply_from_outcome
     from tests.conftest import data_file

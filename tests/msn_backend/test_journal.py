@@ -4,8 +4,8 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.pgo import encoded_stream, feed
 from msn_backend.backend import Backend
-from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.config import FsyncPolicy
 from msn_backend.storage.journal import MAGIC, CommitEntry, Journal, JournalError, MessageEntry, read_journal
 from tests.conftest import data_file

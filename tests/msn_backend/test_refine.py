@@ -4,12 +4,12 @@ import gtsam
 import numpy as np
 import pytest
 
+from benchmarks import pgo
+from benchmarks.pgo import encoded_stream, feed
 from factors.builders import pose_rows, prior_record
 from factors.covariance import isotropic
 from factors.records import FactorKind, FactorRecord
 from msn_backend.backend import Backend
-from msn_backend.bench import pgo
-from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.config import Initialization
 from msn_backend.graph.refine import Starts, arrays_to_values, refine, tree_values
 from msn_backend.schema import Pose

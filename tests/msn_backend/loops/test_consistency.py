@@ -3,9 +3,9 @@
 import gtsam
 import numpy as np
 
+from benchmarks import pgo
 from factors.builders import between_record, msg_from_pose3, prior_record
 from factors.records import FactorKind
-from msn_backend.bench import pgo
 from msn_backend.loops import consistency
 from tests.conftest import data_file
 

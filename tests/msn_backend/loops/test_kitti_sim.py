@@ -3,10 +3,10 @@
 import gtsam
 import numpy as np
 
+from benchmarks.loops import ate_m, batch_solve, loop_record
 from factors.records import FactorKind
 from frontends.sim import SimConfig, Simulator, TrajectoryFormat, read_trajectory
 from msn_backend.backend import Backend
-from msn_backend.bench.loops import ate_m, batch_solve, loop_record
 from msn_backend.config import GraphConfig, LoopConfig
 from msn_backend.inspect import summarize
 from msn_backend.loops.closer import LoopSource, LoopStatus

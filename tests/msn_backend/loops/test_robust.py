@@ -9,9 +9,9 @@ import msgspec
 import numpy as np
 import pytest
 
+from benchmarks import robust
 from factors.records import FactorKind
 from msn_backend.backend import Backend
-from msn_backend.bench import robust
 from msn_backend.loops import gates
 from msn_backend.loops.closer import LoopLayer, LoopStatus
 from msn_backend.schema import EventKind, RelativeKind

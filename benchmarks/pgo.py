@@ -325,7 +325,7 @@ def run(
     if best_known is not None:
         out.update(best_known_error=best_known, best_error_ratio=file_err / best_known)
     if clean is not None:
-        from msn_backend.bench.robust import Scorer
+        from benchmarks.robust import Scorer
 
         scorer = Scorer(read_pose_graph(clean, cfg.graph.planar_lift_sigma), lambda i: backend.keys.pose(robot, i))
         s = scorer(estimate)

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.pgo import encoded_stream, feed
 from frontends.client import BackendClient
 from frontends.posegraph import read_pose_graph, stream
 from msn_backend import security
 from msn_backend.backend import Backend
-from msn_backend.bench.pgo import encoded_stream, feed
 from msn_backend.config import Config, dump_config
 from msn_backend.launch import BackendProcess, free_port
 from msn_backend.schema import PoseUpdate

@@ -31,17 +31,12 @@ from frontends.datasets import RGBDFolder, downscaled
 from msn_backend.storage.submaps import SubmapStore
 from msn_backend.submaps.config import MapperConfig
 from msn_backend.submaps.field import in_bounds
+from msn_backend.submaps.losses import psnr_db
 from msn_backend.submaps.mapper import MapKeyframe, Mapper
 from msn_backend.submaps.render import Pinhole, camera_rays, pixel_grid, ray_z_scale
 from msn_backend.submaps.submap import SubmapState, field_nbytes
 
 Progress = Callable[[int, int], None]
-
-
-def psnr_db(rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
-    err = (rgb - target) ** 2
-    mse = float(err[mask].mean()) if mask is not None else float(err.mean())
-    return 10.0 * float(np.log10(1.0 / max(mse, 1e-12)))
 
 
 def ssim(rgb: torch.Tensor, target: torch.Tensor) -> float:

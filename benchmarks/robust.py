@@ -27,12 +27,12 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from benchmarks.loops import ate_m
+from benchmarks.pgo import feed, odometry_values
 from factors.builders import gaussian_noise, msg_from_pose3, pose3_from_msg
 from frontends.posegraph import Edge, PoseGraph, plan, read_pose_graph, stream
 from msn_backend import schema
 from msn_backend.backend import Backend
-from msn_backend.bench.loops import ate_m
-from msn_backend.bench.pgo import feed, odometry_values
 from msn_backend.config import Config
 from msn_backend.errors import first_line
 from msn_backend.loops import gates

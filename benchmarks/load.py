@@ -1,6 +1,6 @@
 """``msn-backend bench load``: many front-end processes at a fixed rate against one real ``serve``.
 
-Each front-end is a process of its own (``python -m msn_backend.bench.load --frontend ...``) that drives a robot
+Each front-end is a process of its own (``python -m benchmarks.load --frontend ...``) that drives a robot
 round a circle (:func:`robot_steps`): a keyframe and its odometry per step, true loops now and then, at ``rate``
 messages per second for ``duration_s``. It reports what it sent, what was acknowledged and how long each ack
 took. The benchmark samples the backend's memory meanwhile, copies its journal half-way (a kill at that point),
@@ -201,7 +201,7 @@ def run(
                     [
                         sys.executable,
                         "-m",
-                        "msn_backend.bench.load",
+                        "benchmarks.load",
                         "--frontend",
                         backend.endpoint,
                         f"r{k}",

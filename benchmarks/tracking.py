@@ -20,9 +20,9 @@ import numpy as np
 from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
 
+from benchmarks.loops import ate_m
 from frontends.datasets import RGBDFolder
 from frontends.tracking import Tracker, TrackerConfig, WindowMode
-from msn_backend.bench.loops import ate_m
 
 Progress = Callable[[int, int], None]
 
