@@ -13,17 +13,19 @@ Per configured robot (``ros2.inputs``):
 
 The converters are pure (messages in, the backend's messages out); :class:`Ros2Inputs` subscribes on Zenoh with the
 rmw_zenoh keys and subscription liveliness tokens and sends through a :class:`BackendClient` (outbox, acks), so a
-backend restart loses nothing. Zenoh's callbacks only enqueue; one worker per robot decodes and converts.
+backend restart loses nothing. A bridge restart neither: each robot is source ``ros2-<robot>``, and a new bridge
+carries on after what the backend acknowledged, from the robot's last keyframe. Zenoh's callbacks only enqueue;
+one worker per robot decodes and converts.
 """
 
 from __future__ import annotations
 
 import bisect
+import json
 import logging
 import math
 import queue
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -40,6 +42,7 @@ from msn_backend.config import Ros2Config, Ros2Input
 from msn_backend.geometry import pose_from_matrix, rotation_from_quaternion
 from msn_backend.rmw_zenoh import TYPESTORE, endpoint_token, topic_key
 from msn_backend.schema import Keyframe, PosePrior, RelativeKind, RelativePose
+from msn_backend.wire import Keys, get_one
 
 log = logging.getLogger(__name__)
 
@@ -241,11 +244,20 @@ class CameraSync:
 class RobotInput:
     """One robot's topics: a worker thread turns their samples into messages for its client (see the module doc)."""
 
-    def __init__(self, cfg: Ros2Config, inp: Ros2Input, client: BackendClient):
+    def __init__(self, cfg: Ros2Config, inp: Ros2Input, client: BackendClient, resume: dict | None = None):
+        """``resume``: the backend's record of the robot's last keyframe (``last_keyframe``, ``stamp_ns``,
+        ``T_world_cam``), after which odometry carries on (a restarted bridge)."""
         self.cfg, self.inp, self.client = cfg, inp, client
         make = _Stamp(client.source, inp.robot)
         self.odometry = OdometryKeyframer(inp, make)
         self.priors = PriorMatcher(inp.sync_tolerance_s, make)
+        if resume is not None:
+            row = resume["T_world_cam"]
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = rotation_from_quaternion(row[3:7]), row[:3]
+            kf_id, stamp = int(resume["last_keyframe"]), int(resume["stamp_ns"])
+            self.odometry.next_id, self.odometry.last = kf_id + 1, (kf_id, stamp, T)
+            self.priors.sample(stamp, T, kf_id)
         self.camera = CameraSync(inp.sync_tolerance_s)
         self.replayer = Replayer(ReplayConfig(robot=inp.robot, source=client.source, poses=PoseSource.TRACK))
         self.queue: queue.Queue = queue.Queue(QUEUE)
@@ -357,6 +369,16 @@ def check_input(inp: Ros2Input, where: str) -> None:
             raise ValueError(f"{where}.{name}: a fully qualified topic starts with '/', got {topic!r}")
 
 
+def backend_state(session: zenoh.Session, prefix: str, timeout_s: float = 10.0) -> dict:
+    """The backend's state (what it acknowledged per source, each robot's last keyframe), or nothing yet where no
+    backend answers: then every robot starts fresh."""
+    try:
+        return json.loads(get_one(session, Keys(prefix).state, timeout_s=timeout_s))
+    except RuntimeError as exc:
+        log.warning("ROS 2 inputs: no backend state (%s); every robot starts at keyframe 0", exc)
+        return {}
+
+
 class Ros2Inputs:
     """Subscribes to every ``ros2.inputs`` topic the rmw_zenoh way and feeds each robot's :class:`RobotInput`."""
 
@@ -364,7 +386,6 @@ class Ros2Inputs:
                  entity: object = None, identity=None):  # fmt: skip
         """``entity``: a callable giving the next entity id of the bridge's node (its liveliness tokens)."""
         self.session, self.cfg = session, cfg
-        boot = time.strftime("%Y%m%dT%H%M%S")
         self.robots: list[RobotInput] = []
         self._subs, self._tokens = [], []
         zid = str(session.info.zid())
@@ -372,11 +393,21 @@ class Ros2Inputs:
         next_entity = entity or (lambda: next(counter))
         for n, inp in enumerate(cfg.inputs):
             check_input(inp, f"ros2.inputs[{n}]")
-            # A new source per bridge run: the backend de-duplicates on (source, seq), so a restarted bridge must
-            # not reuse the seqs of the last one.
-            client = BackendClient(connect, robot=inp.robot, source=f"ros2-{inp.robot}-{boot}", prefix=prefix,
+        state = backend_state(session, prefix)
+        for inp in cfg.inputs:
+            # One source per robot, kept across bridge restarts: a robot's keyframes come from one source, and a
+            # restarted bridge carries on after what the backend acknowledged, from the robot's last keyframe.
+            source = f"ros2-{inp.robot}"
+            last = state.get("robots", {}).get(inp.robot)
+            if last is not None and inp.image:
+                raise ValueError(
+                    f"robot {inp.robot} already has keyframes in this session (up to {last['last_keyframe']}): a new "
+                    "tracker cannot carry on a camera robot's chain; give the input another robot name"
+                )
+            first_seq = int(state.get("acked", {}).get(source, -1)) + 1
+            client = BackendClient(connect, robot=inp.robot, source=source, prefix=prefix, first_seq=first_seq,
                                    identity=identity)  # fmt: skip
-            robot = RobotInput(cfg, inp, client)
+            robot = RobotInput(cfg, inp, client, resume=last)
             self.robots.append(robot)
             for topic, msgtype, role in robot.topics():
                 key = topic_key(cfg.domain, topic, msgtype)

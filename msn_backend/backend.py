@@ -173,6 +173,8 @@ class Backend:
         self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
         self.keys = KeyScheme()
         self.keyframes: dict[tuple[str, int], KeyframeState] = {}
+        self.last_keyframe: dict[str, KeyframeState] = {}
+        """Each robot's newest keyframe (in arrival order): where a restarted front-end carries on from."""
         self.final_attempts: dict[str, str] = {}
         """Each start of the final refinement: its error, or why it failed (see ``refine_graph``)."""
         self.seqs = SeqLedger()
@@ -441,6 +443,7 @@ class Backend:
             self.keys.label(keyframe.robot)  # a new robot's label, now that its first keyframe is in
             self.owners.setdefault(keyframe.robot, msg.source)
             self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
+            self.last_keyframe[keyframe.robot] = keyframe
             self._allocate(keyframe)
             if records and records[0].kind is FactorKind.PRIOR:  # the gauge prior of a robot's first keyframe
                 if self._robots_with_prior:
@@ -1422,6 +1425,14 @@ class Backend:
             "loops_confirmed": self.stats.confirmations,
             "loops_held": sum(lp.status is LoopStatus.HELD for lp in self.loops.loops),
             "final_attempts": self.final_attempts,
+            "robots": {
+                robot: {
+                    "last_keyframe": kf.id,
+                    "stamp_ns": kf.stamp_ns,
+                    "T_world_cam": [*kf.T_world_cam.t, *kf.T_world_cam.q],
+                }
+                for robot, kf in self.last_keyframe.items()
+            },
             "p50_update_ms": pct(50),
             "p90_update_ms": pct(90),
             "p99_update_ms": pct(99),

@@ -226,38 +226,35 @@ def run_bridge(endpoint: str, cfg: Ros2Config, publish) -> dict:
         ros.close()
 
 
-def test_an_odometry_stream_with_priors_ends_as_the_same_graph_as_the_same_poses_sent_natively(
-    backend_process, tmp_path
-):
-    poses = kitti_base_poses(120)  # 12 s of KITTI 00 at 10 Hz, about 1 m apart
-    stamps = [1_700_000_000_000_000_000 + i * 100_000_000 for i in range(len(poses))]
-    inp = Ros2Input(robot="r1", odometry="/r1/odom", prior="/r1/gnss", keyframe_translation_m=2.5)
-    cfg = Ros2Config(inputs=[inp], cloud_period_s=0.0)
-    prior_at = [0, 40, 80, 119]
+STAMPS = [1_700_000_000_000_000_000 + i * 100_000_000 for i in range(120)]
+PRIOR_AT = [0, 40, 80, 119]
+ODOM_INPUT = Ros2Input(robot="r1", odometry="/r1/odom", prior="/r1/gnss", keyframe_translation_m=2.5)
+
+
+def odometry_publisher(poses: list[np.ndarray], frames: range, garbage: bool = False):
+    """``publish(ros)`` for :func:`run_bridge`: Odometry of ``frames`` and a GNSS fix at each of PRIOR_AT among
+    them (the fix is the frame's true pose, the odometry exact)."""
 
     def publish(ros):
         odo, gnss = RosPublisher(ros, "/r1/odom", ODOMETRY), RosPublisher(ros, "/r1/gnss", POSE_COV)
         time.sleep(0.5)  # new publishers reach the bridge's subscriptions (rmw_zenoh's are no different)
-        odo.pub.put(b"\x00\x01\x00\x00 not an Odometry")  # refused with a reason; the stream goes on
-        for i, (s, M) in enumerate(zip(stamps, poses, strict=True)):
-            if i in prior_at:  # a fix at this stamp
-                gnss.put(pose_prior(s, M), s)
-            odo.put(odometry(s, M), s)
+        if garbage:
+            odo.pub.put(b"\x00\x01\x00\x00 not an Odometry")  # refused with a reason; the stream goes on
+        for i in frames:
+            if i in PRIOR_AT:
+                gnss.put(pose_prior(STAMPS[i], poses[i]), STAMPS[i])
+            odo.put(odometry(STAMPS[i], poses[i]), STAMPS[i])
 
-    publish.count = 1 + len(poses) + len(prior_at)
-    ros_run, native_run = tmp_path / "ros", tmp_path / "native"
-    # Both at once: a port just closed can come back from free_port() while its connections linger.
-    ros_backend, native_backend = backend_process(ros_run), backend_process(native_run)
-    stats = run_bridge(ros_backend.endpoint, cfg, publish)
-    ros_backend.stop()  # the final refinement, then the session's files
-    assert stats["refused"] == 1 and stats["dropped"] == 0 and stats["priors"] == len(prior_at), stats
-    assert any("/MS/" in t and "%r1%odom" in t for t in stats["tokens"]), stats["tokens"]
+    publish.count = garbage + len(frames) + sum(i in PRIOR_AT for i in frames)
+    return publish
 
-    # The same poses sent natively: a keyframe past 2.5 m or 10 degrees, odometry between, each fix a prior on the
-    # latest keyframe at or before it (the odometry is exact here, so the fix carried there is that keyframe's pose).
-    with BackendClient([native_backend.endpoint], robot="r1", source="n") as c:
+
+def send_natively(endpoint: str, poses: list[np.ndarray]) -> None:
+    """The same poses sent natively: a keyframe past 2.5 m or 10 degrees, odometry between, each fix a prior on the
+    latest keyframe at or before it (the odometry is exact here, so the fix carried there is that keyframe's pose)."""
+    with BackendClient([endpoint], robot="r1", source="n") as c:
         last = None
-        for i, (s, M) in enumerate(zip(stamps, poses, strict=True)):
+        for i, (s, M) in enumerate(zip(STAMPS, poses, strict=True)):
             step = None if last is None else np.linalg.inv(last[1]) @ M
             turn = 0.0 if step is None else np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
             if step is None or np.linalg.norm(step[:3, 3]) >= 2.5 or turn >= 10.0:
@@ -268,19 +265,53 @@ def test_an_odometry_stream_with_priors_ends_as_the_same_graph_as_the_same_poses
                                    T_from_to=pose_from_matrix(step),
                                    covariance=ros_to_gtsam(ODOM_COV_ROS).ravel().tolist()))  # fmt: skip
                 last = (kf, M)
-            if i in prior_at:
+            if i in PRIOR_AT:
                 c.send(c.stamp(PosePrior, id=last[0], stamp_ns=s, T_world_cam=pose_from_matrix(last[1]),
                                covariance=ros_to_gtsam(GNSS_COV_ROS).ravel().tolist()))  # fmt: skip
         assert c.wait_acked(timeout=60)
-    native_backend.stop()
+
+
+def assert_same_graph(ros_run, native_run, keyframes: int) -> None:
     ros_view, native_view = load_run(ros_run), load_run(native_run)
     _, ros_stamps, ros_rows = ros_view.trajectory("r1")
     _, native_stamps, native_rows = native_view.trajectory("r1")
-    assert stats["keyframes"] == len(native_stamps) > len(prior_at)
+    assert keyframes == len(native_stamps) > len(PRIOR_AT)
     assert np.array_equal(ros_stamps, native_stamps)
     assert np.allclose(ros_rows, native_rows, atol=1e-9)
     assert ros_view.summary["factors_by_kind"] == native_view.summary["factors_by_kind"]
-    assert ros_view.summary["factors_by_kind"]["prior"] >= len(prior_at)
+    assert ros_view.summary["factors_by_kind"]["prior"] >= len(PRIOR_AT)
+
+
+def test_an_odometry_stream_with_priors_ends_as_the_same_graph_as_the_same_poses_sent_natively(
+    backend_process, tmp_path
+):
+    poses = kitti_base_poses(120)  # 12 s of KITTI 00 at 10 Hz, about 1 m apart
+    cfg = Ros2Config(inputs=[ODOM_INPUT], cloud_period_s=0.0)
+    ros_run, native_run = tmp_path / "ros", tmp_path / "native"
+    # Both at once: a port just closed can come back from free_port() while its connections linger.
+    ros_backend, native_backend = backend_process(ros_run), backend_process(native_run)
+    stats = run_bridge(ros_backend.endpoint, cfg, odometry_publisher(poses, range(120), garbage=True))
+    ros_backend.stop()  # the final refinement, then the session's files
+    assert stats["refused"] == 1 and stats["dropped"] == 0 and stats["priors"] == len(PRIOR_AT), stats
+    assert any("/MS/" in t and "%r1%odom" in t for t in stats["tokens"]), stats["tokens"]
+    send_natively(native_backend.endpoint, poses)
+    native_backend.stop()
+    assert_same_graph(ros_run, native_run, stats["keyframes"])
+
+
+def test_a_restarted_bridge_carries_a_robot_on_from_its_last_keyframe(backend_process, tmp_path):
+    poses = kitti_base_poses(120)
+    cfg = Ros2Config(inputs=[ODOM_INPUT], cloud_period_s=0.0)
+    ros_run, native_run = tmp_path / "ros", tmp_path / "native"
+    ros_backend, native_backend = backend_process(ros_run), backend_process(native_run)
+    first = run_bridge(ros_backend.endpoint, cfg, odometry_publisher(poses, range(0, 57)))
+    second = run_bridge(ros_backend.endpoint, cfg, odometry_publisher(poses, range(57, 120)))  # a new bridge
+    ros_backend.stop()
+    assert first["refused"] == second["refused"] == 0 and first["keyframes"] > 2 and second["keyframes"] > 2
+    send_natively(native_backend.endpoint, poses)
+    native_backend.stop()
+    assert load_run(ros_run).summary["rejected"] == 0  # no clash: ids and seqs go on where the first run stopped
+    assert_same_graph(ros_run, native_run, first["keyframes"] + second["keyframes"])
 
 
 def test_rgbd_images_published_the_ros_way_are_tracked_as_the_replayer_tracks_them(backend_process, tmp_path):
