@@ -26,6 +26,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -369,14 +370,22 @@ def check_input(inp: Ros2Input, where: str) -> None:
             raise ValueError(f"{where}.{name}: a fully qualified topic starts with '/', got {topic!r}")
 
 
-def backend_state(session: zenoh.Session, prefix: str, timeout_s: float = 10.0) -> dict:
-    """The backend's state (what it acknowledged per source, each robot's last keyframe), or nothing yet where no
-    backend answers: then every robot starts fresh."""
-    try:
-        return json.loads(get_one(session, Keys(prefix).state, timeout_s=timeout_s))
-    except RuntimeError as exc:
-        log.warning("ROS 2 inputs: no backend state (%s); every robot starts at keyframe 0", exc)
-        return {}
+def backend_state(session: zenoh.Session, prefix: str, wait_s: float = 120.0) -> dict:
+    """The backend's state (what it acknowledged per source, each robot's last keyframe). A backend still
+    replaying its journal (``serve --resume``) answers once it is done, so this asks again for up to ``wait_s``;
+    with no answer by then every robot starts fresh (said)."""
+    deadline, said = time.monotonic() + wait_s, False
+    while True:
+        try:
+            return json.loads(get_one(session, Keys(prefix).state, timeout_s=5.0))
+        except RuntimeError as exc:
+            if time.monotonic() >= deadline:
+                log.warning("ROS 2 inputs: no backend state (%s); every robot starts at keyframe 0", exc)
+                return {}
+            if not said:
+                log.info("ROS 2 inputs: waiting for the backend's state (a resume may still be replaying)")
+                said = True
+            time.sleep(0.5)
 
 
 class Ros2Inputs:
