@@ -51,6 +51,7 @@ from msn_backend.loops import consistency, gates
 from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
 from msn_backend.loops.verify import FeatureSet
 from msn_backend.node.intake import Seen, SeqLedger
+from msn_backend.node.refinement import RefinementSchedule
 from msn_backend.schema import (
     Event,
     EventKind,
@@ -74,10 +75,6 @@ from msn_backend.storage.session import CONFIG, KeyframeInfo, LoopAudit, Session
 from msn_backend.submaps.allocation import AllocationReason, Allocator
 
 log = logging.getLogger(__name__)
-
-WORKER_CHECK_INTERVAL_S = 0.01
-"""Commits closer together than this share one look at the refinement worker (a pipe poll per commit would
-cost a fast stream more than its updates)."""
 
 
 UNKNOWN_KEYFRAME_WAIT_S = 30.0
@@ -208,9 +205,7 @@ class Backend:
         self._replaying = False
         self._replay_quarantine: set[int] = set()  # record ids the journaled commit being replayed left out
         self._flush_loops = False
-        self._last_refine_start = -np.inf
-        self._last_worker_check = -np.inf
-        self._refine_interval_s = cfg.refinement.min_interval_s
+        self.schedule = RefinementSchedule(cfg.refinement)
         self._worker: RefinementWorker | None = None
         if workers and cfg.refinement.enabled:
             self._worker = RefinementWorker(cfg.refinement)
@@ -1000,7 +995,7 @@ class Backend:
         return self._pending_housekeeping or self._worker_check_due(time.perf_counter())
 
     def _worker_check_due(self, now: float) -> bool:
-        return self._worker is not None and now - self._last_worker_check >= WORKER_CHECK_INTERVAL_S
+        return self._worker is not None and self.schedule.check_due(now)
 
     def housekeeping(self) -> None:
         """Periodic snapshot after updates; refinement results and triggers (cheap to call when idle too)."""
@@ -1016,16 +1011,11 @@ class Backend:
         now = time.perf_counter()
         if not self._worker_check_due(now):
             return
-        self._last_worker_check = now
+        self.schedule.checked(now)
         try:
             if self._worker.busy:
                 self._handle_reply(self._worker.poll())
-            rc = self.cfg.refinement
-            if (
-                not self._worker.busy
-                and self.stats.loops_since_refinement >= rc.min_new_loops
-                and now - self._last_refine_start >= self._refine_interval_s
-            ):
+            if not self._worker.busy and self.schedule.start_due(now, self.stats.loops_since_refinement):
                 self._start_refinement()
         except RuntimeError as exc:
             self._worker_failed(exc)
@@ -1068,7 +1058,7 @@ class Backend:
         else:
             base, candidates, accepted, proposed, self._check_ids = check
             self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
-        self._last_refine_start = time.perf_counter()
+        self.schedule.started(time.perf_counter())
         self.stats.loops_since_refinement = 0
         self.stats.refinements_started += 1
 
@@ -1086,7 +1076,7 @@ class Backend:
             "batch_final_error": reply.final_error,
         }
         if reply.error:
-            self._back_off(applied=False)
+            self.schedule.back_off(applied=False)
             self.emit(EventKind.REFINEMENT, f"refinement failed: {reply.error}", **reply.attempts, **numbers)
             return
         if reply.checked and self._apply_verdict(reply, numbers, final):
@@ -1095,7 +1085,7 @@ class Backend:
         if reply.final_error >= reply.initial_error * threshold:
             # The solve barely moved from the estimate it started at: nothing to gain, and no need to hold up
             # the graph node with a whole-graph estimate and two error evaluations (tens of ms on sphere2500).
-            self._back_off(applied=False)
+            self.schedule.back_off(applied=False)
             self.emit(
                 EventKind.REFINEMENT,
                 f"refinement not applied (it lowered its own start only from {reply.initial_error:.6g} to "
@@ -1112,7 +1102,7 @@ class Backend:
         current = self.core.measured_error(current_values)  # what was measured: damping is the solver's, not ours
         proposed = self.core.measured_error(candidate)
         applied = proposed < current * threshold
-        self._back_off(applied)
+        self.schedule.back_off(applied)
         if applied:
             if self.journal is not None:
                 self._append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
@@ -1128,13 +1118,6 @@ class Backend:
             **reply.attempts,
             **numbers,
         )
-
-    def _back_off(self, applied: bool) -> None:
-        """iSAM2 usually tracks the optimum: wait longer while refinements find nothing, so the worker does
-        not take a core from the incremental path for nothing; an applied one resets the wait."""
-        rc = self.cfg.refinement
-        grown = min(self._refine_interval_s * rc.backoff, rc.max_interval_s)
-        self._refine_interval_s = rc.min_interval_s if applied else max(grown, rc.min_interval_s)
 
     def _merged(self, refined: gtsam.Values, current: gtsam.Values) -> gtsam.Values:
         """Refined poses, plus the current estimate for keys that entered the graph while it ran."""
@@ -1240,7 +1223,7 @@ class Backend:
         if self.journal is not None:
             self._append(entry)
         self._apply_decisions(entry)
-        self._back_off(applied=True)
+        self.schedule.back_off(applied=True)
         self.stats.refinements_applied += 1
         self.emit(
             EventKind.REFINEMENT,

@@ -230,16 +230,16 @@ def test_refinement_backs_off_while_it_finds_nothing(cfg):
 
     refine_now()  # iSAM2 ends a little above the batch optimum here: this one is applied
     applied = backend.stats.refinements_applied
-    assert applied == 1 and backend._refine_interval_s == 1.0
+    assert applied == 1 and backend.schedule.interval_s == 1.0
     refine_now()  # converged: nothing to apply
-    assert backend.stats.refinements_applied == applied and backend._refine_interval_s == 2.0
+    assert backend.stats.refinements_applied == applied and backend.schedule.interval_s == 2.0
     refine_now()
-    assert backend._refine_interval_s == 3.0  # capped
+    assert backend.schedule.interval_s == 3.0  # capped
     keys, rows = pose_rows(backend.core.estimate())
     rows[:, :3] += np.random.default_rng(0).normal(0.0, 0.2, (len(keys), 3))
     backend.core.reseed(arrays_to_values(keys, rows))  # knock the estimate off the optimum
     refine_now()
-    assert backend.stats.refinements_applied == applied + 1 and backend._refine_interval_s == 1.0
+    assert backend.stats.refinements_applied == applied + 1 and backend.schedule.interval_s == 1.0
 
 
 def test_final_refinement_is_applied_whenever_it_is_better(cfg):
