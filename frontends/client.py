@@ -98,6 +98,10 @@ class BackendClient:
             raise ValueError(f"message source {msg.source!r} is not this client's {self.source!r}")
         with self._lock:
             self._seq = max(self._seq, msg.seq + 1)
+        self._enqueue(msg)
+
+    def _enqueue(self, msg: msgspec.Struct) -> None:
+        """Into the outbox and onto the wire (``msg`` validated already)."""
         key = self.keys.inbound(msg.robot, inbound_kind(msg))
         entry = (key, schema.encode(msg), schema.encoding_of(type(msg)), time.monotonic())
         with self._lock:
@@ -111,7 +115,7 @@ class BackendClient:
         with self._lock:
             msg = msgspec.structs.replace(msg, source=self.source, seq=self._seq)
             self._seq += 1
-        self.send(msg)
+        self._enqueue(msg)
         return msg
 
     def _publish(self, entry: tuple[str, bytes, str, float]) -> None:

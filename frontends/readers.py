@@ -659,6 +659,14 @@ def _decode_image(msg: Any, msgtype: str, where: str) -> np.ndarray:
     raise DatasetError(f"{where}: image encoding {enc!r} is not supported")
 
 
+def depth_metres(raw: np.ndarray, where: str) -> np.ndarray:
+    """A decoded ROS depth image (16UC1 millimetres or 32FC1 metres, REP 118) as float32 metres, 0 where invalid."""
+    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
+        raise DatasetError(f"{where}: depth must be 16UC1 (mm) or 32FC1 (m), got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / np.float32(_ROS_DEPTH_SCALE["16UC1"]) if raw.dtype == np.uint16 else raw
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0)).astype(np.float32)
+
+
 def _intrinsics_from_info(msg: Any) -> tuple[Intrinsics, np.ndarray | None]:
     K = np.asarray(getattr(msg, "k", None) if hasattr(msg, "k") else msg.K, float)
     D = np.asarray(getattr(msg, "d", None) if hasattr(msg, "d") else msg.D, float)
@@ -797,13 +805,9 @@ class RosBag(_FrameSequence):
         if j is not None and self.depth_topic:
             dwhere = f"{self.path}: {self.depth_topic}[{j}]"
             dmsg, dtype_ = self._message(self.depth_topic, self._entries[self.depth_topic], j)
-            raw = _decode_image(dmsg, dtype_, dwhere)
-            if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
-                raise DatasetError(f"{dwhere}: depth must be 16UC1 (mm) or 32FC1 (m), got {raw.dtype} {raw.shape}")
-            if raw.shape != rgb.shape[:2]:
-                raise DatasetError(f"{dwhere}: depth is {raw.shape[1]}x{raw.shape[0]}, colour {k.width}x{k.height}")
-            depth = raw.astype(np.float32) / np.float32(1000.0) if raw.dtype == np.uint16 else raw
-            depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0)).astype(np.float32)
+            depth = depth_metres(_decode_image(dmsg, dtype_, dwhere), dwhere)
+            if depth.shape != rgb.shape[:2]:
+                raise DatasetError(f"{dwhere}: depth is {depth.shape[1]}x{depth.shape[0]}, colour {k.width}x{k.height}")
         return Frame(i, rgb, depth, None, k, self._images[i].stamp_ns, None, distortion=self.distortion)
 
 

@@ -21,7 +21,7 @@ from frontends.client import BackendClient
 from frontends.datasets import Frame, keyframe_from_frame
 from frontends.stereo import with_stereo_depth
 from frontends.tracking import Tracker, TrackerConfig
-from msn_backend.geometry import pose_from_matrix
+from msn_backend.geometry import moved_enough, pose_from_matrix
 from msn_backend.schema import PoseUpdate, RelativeKind, RelativePose
 
 
@@ -81,10 +81,6 @@ Progress = Callable[[int, int, int], None]
 """(frames done, frames total, keyframes)."""
 
 
-def _rotation_deg(T: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 class Replayer:
     """Turns frames into keyframes and relative poses (no transport: :func:`replay` sends them)."""
 
@@ -124,7 +120,7 @@ class Replayer:
         if self._last_kf is not None:
             kf_id, T_last = self._last_kf
             T_rel = np.linalg.inv(T_last) @ T
-            if np.linalg.norm(T_rel[:3, 3]) < c.min_translation_m and _rotation_deg(T_rel) < c.min_rotation_deg:
+            if not moved_enough(T_rel, c.min_translation_m, c.min_rotation_deg):
                 return [], T
         new_id = 0 if self._last_kf is None else self._last_kf[0] + 1
         msgs = [self._keyframe(frame, new_id, T, seq())]

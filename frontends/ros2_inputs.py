@@ -36,13 +36,13 @@ import zenoh
 from factors.covariance import ros_to_gtsam
 from frontends.client import BackendClient
 from frontends.datasets import Frame
-from frontends.readers import _decode_image, _intrinsics_from_info
+from frontends.readers import _decode_image, _intrinsics_from_info, depth_metres
 from frontends.replay import PoseSource, ReplayConfig, Replayer
 from msn_backend import schema
 from msn_backend.config import Ros2Config, Ros2Input
-from msn_backend.geometry import pose_from_matrix, rotation_from_quaternion
+from msn_backend.geometry import matrix_from_pose, moved_enough, pose_from_matrix, rotation_from_quaternion
 from msn_backend.rmw_zenoh import TYPESTORE, endpoint_token, topic_key
-from msn_backend.schema import Keyframe, PosePrior, RelativeKind, RelativePose
+from msn_backend.schema import Keyframe, Pose, PosePrior, RelativeKind, RelativePose
 from msn_backend.wire import Keys, get_one
 
 log = logging.getLogger(__name__)
@@ -82,10 +82,6 @@ def covariance_or(cov_ros, sigma_rot: float, sigma_trans: float) -> np.ndarray:
     return np.diag([sigma_rot**2] * 3 + [sigma_trans**2] * 3)
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 @dataclass
 class _Stamp:
     """Messages of one robot's input; their seq is a placeholder that ``BackendClient.send_next`` replaces."""
@@ -111,8 +107,7 @@ class OdometryKeyframer:
         if self.last is not None:
             kf_id, _, T_last = self.last
             T_rel = np.linalg.inv(T_last) @ T_odom_base
-            moved = np.linalg.norm(T_rel[:3, 3]) >= c.keyframe_translation_m
-            if not (moved or _angle_deg(T_rel[:3, :3]) >= c.keyframe_rotation_deg):
+            if not moved_enough(T_rel, c.keyframe_translation_m, c.keyframe_rotation_deg):
                 return []
         new = self.next_id
         self.next_id += 1
@@ -233,11 +228,8 @@ class CameraSync:
     def _frame(self, stamp: int, colour, depth) -> Frame:
         k, distortion = self.info
         rgb = _decode_image(colour, IMAGE, f"ROS image at {stamp} ns")
-        raw = _decode_image(depth, IMAGE, f"ROS depth image at {stamp} ns")
-        if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
-            raise ValueError(f"ROS depth image at {stamp} ns: 16UC1 (mm) or 32FC1 (m), got {raw.dtype} {raw.shape}")
-        d = raw.astype(np.float32) / np.float32(1000.0) if raw.dtype == np.uint16 else raw
-        d = np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32)
+        where = f"ROS depth image at {stamp} ns"
+        d = depth_metres(_decode_image(depth, IMAGE, where), where)
         self.index += 1
         return Frame(self.index - 1, rgb, d, None, k, stamp, None, distortion=distortion)
 
@@ -254,8 +246,7 @@ class RobotInput:
         self.priors = PriorMatcher(inp.sync_tolerance_s, make)
         if resume is not None:
             row = resume["T_world_cam"]
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = rotation_from_quaternion(row[3:7]), row[:3]
+            T = matrix_from_pose(Pose(t=row[:3], q=row[3:7]))
             kf_id, stamp = int(resume["last_keyframe"]), int(resume["stamp_ns"])
             self.odometry.next_id, self.odometry.last = kf_id + 1, (kf_id, stamp, T)
             self.priors.sample(stamp, T, kf_id)

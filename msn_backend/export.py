@@ -117,8 +117,7 @@ def export_dot(view: GraphView, max_factors: int = DOT_MAX_FACTORS, points_per_m
         loops = [r for r in between if r.kind is FactorKind.LOOP]
         rest = [r for r in between if r.kind is not FactorKind.LOOP]
         keep = max(max_factors - len(loops), 0)
-        step = max(1, -(-len(rest) // keep)) if keep else len(rest) + 1
-        kept = loops[:max_factors] + rest[::step][:keep]
+        kept = loops[:max_factors] + (rest[:: max(1, -(-len(rest) // keep))][:keep] if keep else [])
         log.warning("%s: %d factors, the dot file shows %d (--max-factors %d; 0 for all of them)", view.origin,
                     len(between), len(kept), max_factors)  # fmt: skip
         between = kept

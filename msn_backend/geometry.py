@@ -41,3 +41,13 @@ def matrix_from_pose(pose: Pose) -> np.ndarray:
     T[:3, :3] = rotation_from_quaternion(pose.q)
     T[:3, 3] = pose.t
     return T
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle (degrees) of a rotation matrix (the upper-left 3x3 of ``R``)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def moved_enough(T_rel: np.ndarray, translation_m: float, rotation_deg: float) -> bool:
+    """Whether a relative motion passes either keyframe threshold (what makes a new keyframe from poses alone)."""
+    return bool(np.linalg.norm(T_rel[:3, 3]) >= translation_m or rotation_angle_deg(T_rel) >= rotation_deg)

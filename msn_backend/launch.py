@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 
-def free_port() -> int:
-    """A loopback TCP port nobody listens on now (parallel tests each get their own)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` (loopback by default) nobody listens on now (parallel tests each get their own)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
         return s.getsockname()[1]
 
 

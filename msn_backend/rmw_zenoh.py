@@ -13,7 +13,7 @@ import struct
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
-from factors.builders import pose3_from_array
+from factors.builders import array_from_pose3, pose3_from_array
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 T = TYPESTORE.types
@@ -94,11 +94,6 @@ def ros_pose(row: np.ndarray):
     return T["geometry_msgs/msg/Pose"](position=p, orientation=q)
 
 
-def pose_row(T_a_b) -> np.ndarray:
-    q, t = T_a_b.rotation().toQuaternion(), T_a_b.translation()
-    return np.array([t[0], t[1], t[2], q.x(), q.y(), q.z(), q.w()])
-
-
 def path_msg(stamps_ns: list[int], rows: list[np.ndarray], frame: str = "map"):
     poses = [T[POSE](header=ros_header(ns, frame), pose=ros_pose(r)) for ns, r in zip(stamps_ns, rows, strict=True)]
     return T[PATH](header=ros_header(stamps_ns[-1] if stamps_ns else 0, frame), poses=poses)
@@ -121,7 +116,7 @@ def map_odom_transform(
 ):  # fmt: skip
     """``map -> robot/odom`` such that it composed with the front-end's ``odom -> base`` is the optimized pose."""
     T_map_odom = pose3_from_array(T_map_base).compose(pose3_from_array(T_odom_base).inverse())
-    return transform_msg(stamp_ns, map_frame, odom_frame.format(robot=robot), pose_row(T_map_odom))
+    return transform_msg(stamp_ns, map_frame, odom_frame.format(robot=robot), array_from_pose3(T_map_odom))
 
 
 def map_odom_msg(stamp_ns: int, robot: str, T_map_base: np.ndarray, T_odom_base: np.ndarray, **frames):

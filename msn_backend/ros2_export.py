@@ -29,6 +29,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from msn_backend.inspect import GraphView
 from msn_backend.rmw_zenoh import (
     CLOUD,
+    MARKERS,
+    PATH,
+    POSE,
+    TF,
     TYPESTORE,
     T,
     cloud_msg,
@@ -39,12 +43,7 @@ from msn_backend.rmw_zenoh import (
     transform_msg,
 )
 
-PATH, POSE, TF = "nav_msgs/msg/Path", "geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"
-IMAGE, MARKERS, DIAG = (
-    "sensor_msgs/msg/CompressedImage",
-    "visualization_msgs/msg/MarkerArray",
-    "diagnostic_msgs/msg/DiagnosticArray",
-)  # noqa: E501
+IMAGE, DIAG = "sensor_msgs/msg/CompressedImage", "diagnostic_msgs/msg/DiagnosticArray"
 MAP_FRAME = "map"
 
 

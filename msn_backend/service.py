@@ -407,17 +407,14 @@ class MappingProcess:
 def pick_ports(endpoints: list[str]) -> list[str]:
     """``tcp/127.0.0.1:0`` (any port) becomes a free port now, so that the mapping node, the bridge and the
     printed endpoint all know where the router listens."""
-    import socket
+    from msn_backend.launch import free_port
 
     out = []
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
         if proto in ("tcp", "tls") and port == "0":
-            family = socket.AF_INET6 if host.startswith("[") else socket.AF_INET
-            with socket.socket(family, socket.SOCK_STREAM) as s:
-                s.bind((host.strip("[]"), 0))
-                ep = f"{proto}/{host}:{s.getsockname()[1]}"
+            ep = f"{proto}/{host}:{free_port(host.strip('[]'))}"
         out.append(ep)
     return out
 
