@@ -195,6 +195,7 @@ def run(
         "true_loops_beyond_kernel": _beyond_kernel(true_d2, cfg),
         "p50_update_ms": 1e3 * backend.latency.quantile_s(50),
         "p99_update_ms": 1e3 * backend.latency.quantile_s(99),
+        "loop_noise_scale": backend.loops.noise_scale,
         "place_query_ms_at_size": _query_time(backend),
         "sim_s": sim_s,
         "ours_total_s": ours_s,

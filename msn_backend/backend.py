@@ -591,16 +591,20 @@ class Backend:
             msg_from_pose3(lp.T_from_to),
             lp.covariance,
             g.loop_kernel,
-            g.loop_kernel_param,
+            self._loop_kernel_param(),
             lp.origin,
         )
+
+    def _loop_kernel_param(self) -> float:
+        """The loop kernel's parameter, in whitened units of the loops' own scale (LoopCloser.noise_scale)."""
+        return self.cfg.graph.loop_kernel_param * float(np.sqrt(self.loops.noise_scale))
 
     def _oriented_record(self, lp: Loop) -> FactorRecord:
         """The same factor written from the loop's newer end."""
         o, g = lp.oriented, self.cfg.graph
         return between_record(
             lp.record_id, FactorKind.LOOP, o.key_new, o.key_old, msg_from_pose3(o.T_new_old), o.cov,
-            g.loop_kernel, g.loop_kernel_param, lp.origin,
+            g.loop_kernel, self._loop_kernel_param(), lp.origin,
         )  # fmt: skip
 
     def _same_frame(self, robot_a: str, robot_b: str) -> bool:
@@ -621,7 +625,7 @@ class Backend:
                 out.append(self._residual_d2(lp))
             return out
 
-        limit = self.cfg.loops.post_check_chi2
+        limit = self.cfg.loops.post_check_chi2 * self.loops.noise_scale
         chi2 = residuals()
         steps = 0
         while self.cfg.loops.post_check and np.mean(chi2) > limit and steps < self.cfg.loops.post_check_iterations:
@@ -1158,7 +1162,8 @@ class Backend:
     def _check_params(self) -> tuple[float, float, float, float]:
         """DCS phi, the limit on residual d2 (the gate's chi-square quantile), the fence and the time budget."""
         c = self.cfg.loops
-        return c.consistency_phi, gates.chi2_threshold(c.mahalanobis_p), c.consistency_fence, c.consistency_budget_s
+        scale = self.loops.noise_scale  # DCS's phi is in d2 units too
+        return c.consistency_phi * scale, self.loops.gate_threshold, c.consistency_fence, c.consistency_budget_s
 
     def _final_check(self) -> None:
         """The consistency check at the end of a session, unless every measured loop is in the graph and agrees
@@ -1176,7 +1181,7 @@ class Backend:
         rc = self.cfg.refinement
         out = refine_checked(
             base, candidates, accepted, proposed, estimate, phi, limit, fence, rc.max_iterations, rc.relative_error_tol,
-            budget_s,
+            budget_s, chordal=True,
         )  # fmt: skip
         self._check_ids = ids
         self._handle_reply(reply_from_outcome(out), final=True)
@@ -1202,7 +1207,7 @@ class Backend:
         # where a rebuild costs a hundred and more. Anything else re-seeds the graph at the check's solution: a
         # retraction (the loop had bent the map), a loop that closes a drift (one Gauss-Newton step from the old
         # linearization point can diverge on it), and the final check (a session ends at its solution).
-        limit = gates.chi2_threshold(self.cfg.loops.mahalanobis_p)
+        limit = self.loops.gate_threshold
         reseed = (
             final
             or any(self.loops.loops[i].status is LoopStatus.ACCEPTED for i, _ in retract)
@@ -1407,6 +1412,7 @@ class Backend:
             "loops_reinstated": self.stats.reinstatements,
             "loops_confirmed": self.stats.confirmations,
             "loops_held": sum(lp.status is LoopStatus.HELD for lp in self.loops.loops),
+            "loop_noise_scale": self.loops.noise_scale,
             "final_attempts": self.final_attempts,
             "robots": {
                 robot: {

@@ -158,6 +158,11 @@ class LoopConfig:
         "Loops spanning more keyframes of one chain skip the joint-marginal gate (costly there) for PCM and the"
         " consistency check, unless the chain's own uncertainty already refuses them; 0: never skip.",
     )
+    noise_scale: bool = doc(
+        True,
+        "Scale the loop layers' thresholds (and the loop kernel) up when the loops' errors are clearly larger than"
+        " their covariances say, by the loops' a-posteriori variance factor (gates.variance_factor).",
+    )
     pcm: bool = doc(True, "Pairwise consistency (PCM): accept loops only in a mutually consistent group.")
     pcm_p: float = doc(0.99, "Chi-square (6 DoF) quantile of the pairwise consistency test.")
     pcm_min_group: int = doc(3, "Mutually consistent loops needed before a group is accepted.")

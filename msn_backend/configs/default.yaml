@@ -105,6 +105,8 @@ loops:
   mahalanobis_p: 0.999
   # Loops spanning more keyframes of one chain skip the joint-marginal gate (costly there) for PCM and the consistency check, unless the chain's own uncertainty already refuses them; 0: never skip.
   joint_gate_max_span: 200
+  # Scale the loop layers' thresholds (and the loop kernel) up when the loops' errors are clearly larger than their covariances say, by the loops' a-posteriori variance factor (gates.variance_factor).
+  noise_scale: true
   # Pairwise consistency (PCM): accept loops only in a mutually consistent group.
   pcm: true
   # Chi-square (6 DoF) quantile of the pairwise consistency test.

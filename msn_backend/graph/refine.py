@@ -8,6 +8,7 @@ no pickle of GTSAM objects); the graph node polls for results and never waits on
 from __future__ import annotations
 
 import heapq
+import logging
 import multiprocessing as mp
 import queue
 import signal
@@ -24,6 +25,8 @@ from factors.records import FactorKind, FactorRecord, RobustKernelKind
 from msn_backend.config import Initialization, RefinementConfig
 from msn_backend.errors import first_line
 from msn_backend.loops import consistency
+
+log = logging.getLogger(__name__)
 
 
 class RefineRequest(msgspec.Struct):
@@ -351,8 +354,11 @@ def refine_checked(
     max_iterations: int = 100,
     relative_error_tol: float = 1e-7,
     budget_s: float = float("inf"),
+    chordal: bool = False,
 ) -> RefineOutcome:
     """The consistency check over ``candidates`` (see :mod:`msn_backend.loops.consistency`) as a refinement.
+
+    ``chordal``: also solve all candidates from the chordal relaxation of the whole graph (the final check).
 
     The graph node passes ``base`` without its damping priors. With them (while damping stayed for ever) CSAIL
     ended nearer its optimum (error ratio 1.006 against 1.017); since re-seeds drop damping once the graph is
@@ -363,10 +369,18 @@ def refine_checked(
     t0 = time.perf_counter()
     current = graph_from_records(base + [r for r, a in zip(candidates, accepted, strict=True) if a])
     initial_error = current.error(initial)
+    all_starts = {}
+    if chordal:
+        try:
+            all_starts["all_chordal"], _ = _start_values(
+                Initialization.CHORDAL.value, None, initial, Starts(base + candidates)
+            )
+        except RuntimeError as exc:
+            log.info("the check's chordal start failed: %s", first_line(exc))
     try:
         v = consistency.check(
             base, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations, relative_error_tol,
-            budget_s,
+            budget_s, all_starts,
         )  # fmt: skip
     except consistency.ConsistencyError as exc:
         return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, str(exc))

@@ -26,6 +26,8 @@ from msn_backend.loops.verify import FeatureSet, verify
 
 log = logging.getLogger(__name__)
 
+REGATE_FACTOR = 2.0
+"""Loops the gate refused are gated again once the noise scale is this many times what they were judged at."""
 CHAIN_MARGIN = 4.0
 """The odometry chain's bound refuses a loop outright only this far beyond the gate (it is linearized at the
 composed odometry, not at the estimate)."""
@@ -143,6 +145,23 @@ class LoopCloser:
         self._chain: dict[tuple[str, int], tuple[int, gtsam.Pose3, np.ndarray]] = {}  # see _extend_chain
         self._pcm_threshold = gates.chi2_threshold(cfg.pcm_p)
         self._gate_threshold = gates.chi2_threshold(cfg.mahalanobis_p)
+        self._chain_d2: list[float] = []  # sorted: every gated loop's d2 with the odometry chain's uncertainty
+        self._noise: float | None = None  # noise_scale, until a loop is gated again
+        self._regated_at = 1.0  # the noise scale at which refused loops were last gated again
+
+    @property
+    def noise_scale(self) -> float:
+        """How much larger than their covariances say the loops' errors are (1 unless clearly more): the
+        a-posteriori variance factor of the loops' chain d2 (:func:`gates.variance_factor`). Every chi-square
+        threshold of the loop layers is multiplied by it, and the loop kernel's parameter by its square root."""
+        if self._noise is None:
+            self._noise = gates.variance_factor(self._chain_d2) if self.cfg.noise_scale else 1.0
+        return self._noise
+
+    @property
+    def gate_threshold(self) -> float:
+        """The Mahalanobis gate's chi-square quantile, scaled by :attr:`noise_scale`."""
+        return self._gate_threshold * self.noise_scale
 
     # -- intake (submit time) -----------------------------------------------------------------------------
 
@@ -277,6 +296,7 @@ class LoopCloser:
             return decided
         ready_ids = {lp.loop_id for lp in ready}
         self._waiting = [lp for lp in self._waiting if lp.loop_id not in ready_ids]
+        ready += self._regated()
         fresh: list[Loop] = []
         for lp in ready:
             o = lp.oriented
@@ -295,6 +315,25 @@ class LoopCloser:
                 self._pool_changed = True
             decided += self._run_pcm(view)
         return decided
+
+    def _regated(self) -> list[Loop]:
+        """Loops the gate refused under a noise scale far below today's, to be gated again: the first loops of a
+        graph whose covariances are all too confident are refused before there are enough of them to measure
+        the scale (sphere_bignoise_vertex3: 7 of its first loops stayed out)."""
+        scale = self.noise_scale
+        if scale <= REGATE_FACTOR * self._regated_at:
+            return []
+        self._regated_at = scale
+        again = [
+            lp
+            for lp in self.loops
+            if lp.status is LoopStatus.REJECTED
+            and lp.layer is LoopLayer.MAHALANOBIS
+            and REGATE_FACTOR * lp.numbers.get("gate_scale", 1.0) < scale
+        ]
+        for lp in again:
+            lp.decide(LoopStatus.PENDING, LoopLayer.NONE, f"gated again at noise scale {scale:.3g}")
+        return again
 
     def _gate_or_refuse(self, view: EstimateView, lp: Loop) -> bool:
         """:meth:`_gate`, with a failure of its arithmetic (an estimate or covariance nobody foresaw) refusing that
@@ -318,16 +357,23 @@ class LoopCloser:
         T_est = view.pose(o.key_new).between(view.pose(o.key_old))
         d2 = gates.residual_d2(o.T_new_old, o.cov, T_est)
         lp.numbers["residual_d2"] = d2
-        if d2 <= self._gate_threshold:
-            self._accept(lp, LoopLayer.MAHALANOBIS, f"agrees with the estimate within its own covariance (d2 {d2:.2f})")
-            return True
         chain = self._chain_covariance(o)
         if chain is not None:
-            d2 = gates.gate_d2(o.T_new_old, o.cov, T_est, chain)
-            lp.numbers["chain_d2"] = d2
-            if d2 > CHAIN_MARGIN * self._gate_threshold:
+            chain_d2 = gates.gate_d2(o.T_new_old, o.cov, T_est, chain)
+            if np.isfinite(chain_d2) and "chain_d2" not in lp.numbers:  # a loop gated again counts once
+                bisect.insort(self._chain_d2, chain_d2)
+                self._noise = None
+            lp.numbers["chain_d2"] = chain_d2
+        lp.numbers["gate_scale"] = self.noise_scale
+        limit = self.gate_threshold
+        if d2 <= limit:
+            self._accept(lp, LoopLayer.MAHALANOBIS, f"agrees with the estimate within its own covariance (d2 {d2:.2f})")
+            return True
+        if chain is not None:
+            d2 = chain_d2
+            if d2 > CHAIN_MARGIN * limit:
                 reason = (
-                    f"d2 {d2:.1f} > {CHAIN_MARGIN:g} x {self._gate_threshold:.1f} against the current estimate even"
+                    f"d2 {d2:.1f} > {CHAIN_MARGIN:g} x {limit:.1f} against the current estimate even"
                     " with the odometry chain's uncertainty"
                 )
                 lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason)
@@ -346,8 +392,8 @@ class LoopCloser:
             return False
         d2 = gates.gate_d2(o.T_new_old, o.cov, T_est, gates.relative_covariance(T_est, joint))
         lp.numbers["mahalanobis_d2"] = d2
-        if d2 > self._gate_threshold:
-            reason = f"d2 {d2:.1f} > {self._gate_threshold:.1f} against the current estimate (joint marginal)"
+        if d2 > limit:
+            reason = f"d2 {d2:.1f} > {limit:.1f} against the current estimate (joint marginal)"
             lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason)
             return True
         return False
@@ -458,7 +504,7 @@ class LoopCloser:
         except Exception:  # noqa: BLE001
             log.exception("PCM could not compare loops %d and %d", a.loop_id, b.loop_id)
             return None
-        return d2 <= self._pcm_threshold
+        return d2 <= self._pcm_threshold * self.noise_scale
 
     def _pair(self, view: EstimateView, a: Loop, b: Loop) -> bool | None:
         """PCM verdict between two pooled loops, computed once (a pool's pairs are asked at every commit)."""

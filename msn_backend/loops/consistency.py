@@ -35,6 +35,10 @@ PRUNE_SHARE = 0.5
 """A loop in a proposal's set with d2 above this share of the threshold agrees only barely (see check)."""
 BORDERLINE = 20.0
 """Loops left out with a residual d2 up to this many times the threshold get the exact innovation test."""
+INNOVATION_SHARE = 0.5
+"""Innovation tests stop once this share of the check's budget is spent, so that its trials and final solve
+still run: a joint marginal costs 90 ms on sphere_bignoise_vertex3, where 921 of them took 85 s of a 122 s check
+and the budget then cut the trials."""
 ABANDON = 1.5
 """A proposal whose cost is this many times the best one's so far is not refined further."""
 PROPOSAL = 30
@@ -174,6 +178,7 @@ def check(
     max_iterations: int = 100,
     relative_error_tol: float = 1e-7,
     budget_s: float = float("inf"),
+    all_starts: dict[str, gtsam.Values] | None = None,
 ) -> Verdict:
     """Classify ``candidates`` (loop records) against ``base`` (everything else) and each other.
 
@@ -187,10 +192,14 @@ def check(
     barely while its cost (:attr:`_Proposal.cost`) falls. The lowest cost wins, the live set on a tie. A robust
     solve alone would not do: DCS treats a loop whose closure strains the odometry more than about ``phi`` as an
     outlier, true or not (one such loop of CSAIL, ignored, leaves the map 50 times the optimum's error).
+    ``all_starts``: more starts for the solve of all candidates (by name; the final check passes the chordal
+    relaxation: a graph whose live map is mostly odometry, a fast stream of GTSAM's sphere_bignoise_vertex3,
+    leaves LM from the estimate in a basin where 76 true loops disagree).
     Raises :class:`ConsistencyError` when no proposal could be solved.
     """
     t0 = time.perf_counter()
     deadline = t0 + budget_s
+    innovation_deadline = t0 + INNOVATION_SHARE * budget_s
     attempts: dict[str, str] = {}
     iterations = 0
     # Every solve here is plain least squares over the set it tries, the objective its cost is measured with; a
@@ -223,8 +232,10 @@ def check(
         if t < limit:
             return d2
         inside = set(inliers)
-        border = [i for i, v in enumerate(d2) if i not in inside and t < v <= BORDERLINE * t]
-        if not border:
+        border = sorted(
+            (i for i, v in enumerate(d2) if i not in inside and t < v <= BORDERLINE * t), key=d2.__getitem__
+        )
+        if not border or time.perf_counter() > innovation_deadline:
             return d2
         try:
             marginals = gtsam.Marginals(graph_from_records(base + [candidates[i] for i in inliers]), values)
@@ -232,6 +243,8 @@ def check(
             return d2
         out = list(d2)
         for i in border:
+            if time.perf_counter() > innovation_deadline:
+                break
             r = candidates[i]
             a, b = r.keys
             try:
@@ -282,6 +295,8 @@ def check(
     # Every loop at once, each with the weight it was sent with: the majority pulls the solution its way, which is
     # how true loops refused against a map that a false one had bent (the gate refuses them all then) win back.
     attempt("all", lambda: lm_of(base + candidates, initial, START))
+    for name, values in (all_starts or {}).items():
+        attempt(name, lambda values=values: lm_of(base + candidates, values, START))
     if not starts:
         raise ConsistencyError(f"no start could be solved: {attempts}")
     # One scale for all: the least bent solution's. A solution bent by false loops inflates every residual, and
@@ -384,7 +399,10 @@ def check(
             tried = solved(best.name, sorted(best.inliers + [i]), best.values, TRIAL)
         except RuntimeError:
             continue
-        if tried.cost < best.cost:
+        # In only if it agrees once in: a false local loop (two poses a few steps apart said to coincide) bends
+        # the map a little and lowers the cost while it still disagrees (CSAIL: d2 33.6 -> 14.3 against a
+        # threshold of 11.4; two such loops put a third on the map's error).
+        if tried.cost < best.cost and tried.residual[i] <= t:
             best = tried
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"

@@ -18,6 +18,42 @@ def chi2_threshold(p: float, dof: int = 6) -> float:
     return float(chi2.ppf(p, dof))
 
 
+NOISE_MIN_LOOPS = 30
+"""Loops with a chain d2 needed before their scale is measured."""
+NOISE_DEAD_ZONE = 2.0
+"""A variance factor up to this is left at 1: the thresholds' quantiles have that much room already."""
+NOISE_SHAPE_TOLERANCE = 0.25
+"""How far (relative) the sample's 10 %/25 % and 50 %/25 % quantile ratios may be from chi-square's."""
+
+
+def variance_factor(d2_sorted: list[float], dof: int = 6) -> float:
+    """The loops' a-posteriori variance factor, from their sorted chain d2 (each loop's squared Mahalanobis
+    distance to the estimate with the odometry chain's uncertainty); 1 unless it is clearly larger.
+
+    Some front-ends and files understate their covariances by a constant: GTSAM's sphere_bignoise_vertex3 has
+    every loop at a chain d2 of 150-850 (median 468) where chi-square(6) expects 5.35, and unit-scale gates then
+    refuse 6,447 of its 6,448 loops. Such a sample looks like one chi-square scaled up: the same quantile ratios,
+    and its lower quartile over chi-square's is the factor. The lower quartile, because false loops sit far out:
+    with at least a quarter true loops it is theirs. A mixture does not look like one chi-square either (true
+    loops small, false ones spread over orders of magnitude: CSAIL with 500 false loops has its 10 % at 2e-4 and
+    its 50 % at 200), and then no factor is taken. On the KITTI simulator with half its candidates false and
+    honest covariances the factor stays 1. Understated scales are left to the consistency check's fence
+    (:func:`msn_backend.loops.consistency.threshold`).
+    """
+    n = len(d2_sorted)
+    if n < NOISE_MIN_LOOPS:
+        return 1.0
+    q10, q25, q50 = (d2_sorted[int(p * (n - 1))] for p in (0.1, 0.25, 0.5))
+    c10, c25, c50 = (chi2_threshold(p, dof) for p in (0.1, 0.25, 0.5))
+    factor = q25 / c25
+    if not np.isfinite(factor) or factor <= NOISE_DEAD_ZONE:
+        return 1.0
+    shape = ((q10 / q25) / (c10 / c25), (q50 / q25) / (c50 / c25))
+    if any(abs(r - 1.0) > NOISE_SHAPE_TOLERANCE for r in shape):
+        return 1.0
+    return float(factor)
+
+
 def inverse_covariance(T: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
     """Covariance of T^-1 given that of T: (T Exp(xi))^-1 = T^-1 Exp(-Ad_T xi)."""
     A = T.AdjointMap()

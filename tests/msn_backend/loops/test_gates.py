@@ -2,6 +2,7 @@
 
 import gtsam
 import numpy as np
+import pytest
 
 from msn_backend.loops import gates
 
@@ -48,3 +49,22 @@ def test_a_reversed_measurement_has_the_same_whitened_error_everywhere():
         v.insert(1, random_pose(rng, 3.0))
         v.insert(2, random_pose(rng, 3.0))
         np.testing.assert_allclose(forward.error(v), backward.error(v), rtol=1e-9)
+
+
+def test_the_variance_factor_of_one_scaled_chi_square_is_its_scale():
+    rng = np.random.default_rng(3)
+    d2 = sorted(80.0 * rng.chisquare(6, 400))
+    assert gates.variance_factor(d2) == pytest.approx(80.0, rel=0.15)
+    assert gates.variance_factor(d2[:20]) == 1.0  # too few loops to measure a scale
+
+
+def test_honest_or_mixed_loops_have_no_variance_factor():
+    rng = np.random.default_rng(4)
+    honest = rng.chisquare(6, 400)
+    assert gates.variance_factor(sorted(honest)) == 1.0
+    # Overstated true loops among false ones far out, however many: no single chi-square, no factor.
+    for share_false in (0.5, 0.8, 0.95):
+        n_false = int(400 * share_false)
+        true = 1e-3 * rng.chisquare(6, 400 - n_false)
+        false = np.exp(rng.uniform(np.log(5.0), np.log(5000.0), n_false))
+        assert gates.variance_factor(sorted([*true, *false])) == 1.0

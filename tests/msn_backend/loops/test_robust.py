@@ -249,3 +249,31 @@ def test_the_odometry_chain_bounds_the_relative_covariance(cfg):
         o = Oriented("r", new, new, "r", old, old, gtsam.Pose3(), np.eye(6))
         np.testing.assert_allclose(closer._chain_covariance(o), expected, rtol=1e-9, atol=1e-12)
     assert closer._chain_covariance(Oriented("r", 5, 5, "q", 2, 2, gtsam.Pose3(), np.eye(6))) is None
+
+
+def test_a_graph_whose_covariances_are_all_too_confident_keeps_every_loop_and_ends_at_its_optimum(cfg, tmp_path):
+    """smallGrid3D with every covariance divided by 50 (the sphere_bignoise_vertex3 case in small): the optimum
+    is the same point, its error 50 times the original's. Unit-scale gates refused every loop of it (file error
+    4.2e6 against 25,896); the loops' variance factor scales the gates up."""
+    import dataclasses
+
+    from benchmarks import pgo
+    from frontends.posegraph import read_pose_graph
+
+    graph = read_pose_graph(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"))
+    confident = [dataclasses.replace(e, covariance=e.covariance / 50.0) for e in graph.edges]
+    path = tmp_path / "confident.g2o"
+    robust.write_g2o(robust.with_edges(graph, confident), path)
+    result = pgo.run(path, cfg, baseline=False, best_known=50.0 * 517.925332)
+    assert result["loops_kept"] == result["loops_in_file"] == 173
+    assert result["best_error_ratio"] <= 1.001
+
+
+def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
+    """CSAIL with the Vertigo benchmark's 100 local false loops (two poses 2-20 apart said to coincide), its
+    covariances overstated a hundredfold: such a loop, tried alone, bends the map a little and lowers the check's
+    cost while it still disagrees. Two got in that way before; one still gets in otherwise (issue 17's open part)."""
+    path = data_file("posegraphs/CSAIL/csail.g2o")
+    result = robust.run(path, cfg, robust.OutlierKind.LOCAL, 100, 0, with_baselines=False)
+    assert result["accepted_false"] <= 1
+    assert result["loop_recall"] == 1.0
