@@ -264,9 +264,15 @@ def test_a_graph_whose_covariances_are_all_too_confident_keeps_every_loop_and_en
     confident = [dataclasses.replace(e, covariance=e.covariance / 50.0) for e in graph.edges]
     path = tmp_path / "confident.g2o"
     robust.write_g2o(robust.with_edges(graph, confident), path)
-    result = pgo.run(path, cfg, baseline=False, best_known=50.0 * 517.925332)
+    result = pgo.run(path, cfg, run_dir=tmp_path / "run", baseline=False, best_known=50.0 * 517.925332)
     assert result["loops_kept"] == result["loops_in_file"] == 173
     assert result["best_error_ratio"] <= 1.001
+    resumed = Backend.resume(tmp_path / "run", workers=False)  # the journal replays the scaled decisions
+    try:
+        assert resumed.loops.noise_scale > 2.0
+        assert sum(lp.status is LoopStatus.ACCEPTED for lp in resumed.loops.loops) == 173
+    finally:
+        resumed.close()
 
 
 def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
