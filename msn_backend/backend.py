@@ -37,7 +37,7 @@ from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme, KeySchemeError
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization, load_config
-from msn_backend.graph.core import GraphCore, GraphCoreError, UpdateResult
+from msn_backend.graph.core import Changes, GraphCore, GraphCoreError, UpdateResult
 from msn_backend.graph.latency import LatencySketch
 from msn_backend.graph.refine import (
     RefinementWorker,
@@ -50,6 +50,7 @@ from msn_backend.graph.refine import (
 from msn_backend.loops import consistency, gates
 from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
 from msn_backend.loops.verify import FeatureSet
+from msn_backend.node import outputs
 from msn_backend.node.intake import Seen, SeqLedger
 from msn_backend.node.refinement import RefinementSchedule
 from msn_backend.schema import (
@@ -1350,6 +1351,44 @@ class Backend:
     def write_trajectories(self) -> None:
         for robot, (stamps, rows) in self.trajectories().items():
             self.session.write_tum(robot, stamps, rows)
+
+    # -- the facade: all the service uses of the graph node (tests/msn_backend/test_facade.py) --------------
+
+    @property
+    def run_dir(self) -> Path | None:
+        """The session directory (None: an in-memory backend)."""
+        return self.session.path if self.session is not None else None
+
+    @property
+    def graph_version(self) -> int:
+        """Bumped by every change of the estimate (an update, a re-seed)."""
+        return self.core.version
+
+    def settle(self) -> None:
+        """Back-substitute now what later updates would (the service does it while front-ends are busy)."""
+        self.core.settle()
+
+    def moved(self) -> Changes:
+        """What changed in the estimate since the last call: keys moved and keys new, at which version."""
+        return self.core.changes()
+
+    def estimates(self, version: int, keys: list[int]) -> list[outputs.Outgoing]:
+        """The PoseUpdates and SubmapAnchors of ``keys`` at ``version``, per robot, ready to publish."""
+        return outputs.estimates(self.core, self.keys, self.submap_anchors, version, keys)
+
+    def refuse_undecodable(self, message: str, robot: str, field: str) -> None:
+        """A sample that never became a message (it did not decode, or it is on the wrong key): counted and said."""
+        self.stats.rejected += 1
+        self.emit(EventKind.INPUT_REJECTED, message, robot=robot, field=field)
+
+    def take_duplicate_sources(self) -> set[str]:
+        """Sources that re-sent acknowledged messages since the last call: they lost their acks and need them again."""
+        again, self.duplicate_sources = self.duplicate_sources, set()
+        return again
+
+    def ack_points(self) -> list[tuple[str, str, int]]:
+        """(source, robot, highest acknowledgeable seq) of every source so far."""
+        return [(source, robot, self.acked(source)) for source, robot in list(self.sources.items())]
 
     def acked(self, source: str) -> int:
         """Highest contiguous seq of ``source`` that is durable in the journal: what an Ack may cover."""

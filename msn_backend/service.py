@@ -28,7 +28,6 @@ from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected
 from msn_backend.config import Config, load_config
 from msn_backend.errors import first_line
-from msn_backend.node import outputs
 from msn_backend.schema import Ack, Event, EventKind, SchemaError
 from msn_backend.storage.session import CONFIG
 from msn_backend.wire import INBOUND_KINDS, Keys, zenoh_config
@@ -106,7 +105,7 @@ class GraphNode:
                         time.sleep(POLL_S)
             except Exception as exc:  # noqa: BLE001 - a broken invariant: stop now, a supervisor restarts us
                 log.critical("fatal: %s: %s", type(exc).__name__, exc, exc_info=True)
-                run_dir = self.backend.session.path if self.backend.session else "RUN_DIR"
+                run_dir = self.backend.run_dir or "RUN_DIR"
                 print(
                     f"msn-backend fatal: {type(exc).__name__}: {exc}; the journal is kept, "
                     f"resume with: msn-backend serve --resume --run-dir {run_dir}",
@@ -226,16 +225,11 @@ class GraphNode:
             if msg.robot != robot:
                 raise SchemaError("robot", f"message robot {msg.robot!r} differs from key robot {robot!r}")
         except SchemaError as exc:
-            self.backend.stats.rejected += 1
-            self.backend.emit(EventKind.INPUT_REJECTED, f"{key}: {exc}", robot=robot, field=exc.field)
+            self.backend.refuse_undecodable(f"{key}: {exc}", robot, exc.field)
             return
         except Exception as exc:  # noqa: BLE001 - whatever one sample does, it is refused, not the service
             log.exception("decoding a sample on %s failed", key)
-            self.backend.stats.rejected += 1
-            self.backend.emit(
-                EventKind.INPUT_REJECTED, f"{key}: internal error: {type(exc).__name__}: {exc}", robot=robot,
-                field="internal",
-            )  # fmt: skip
+            self.backend.refuse_undecodable(f"{key}: internal error: {type(exc).__name__}: {exc}", robot, "internal")
             return
         with contextlib.suppress(InputRejected, SchemaError):  # the backend has emitted the event with the reason
             self.backend.submit(msg, raw=raw)
@@ -264,7 +258,7 @@ class GraphNode:
     def _publish_new(self, keys: list[int]) -> None:
         """The poses an update added, at once and in a small message: a tracker waits for exactly those. What
         else moved follows in :meth:`_publish_poses`, which need not find out before these go."""
-        version = self.backend.core.version
+        version = self.backend.graph_version
         self._fresh = (version, set(keys))
         self._publish_keys(version, keys)
 
@@ -278,7 +272,7 @@ class GraphNode:
         if (s := inbound.try_recv()) is not None:
             self._stash.append(s)
             return
-        self.backend.core.settle()
+        self.backend.settle()
 
     def _chores(self, inbound, idle: bool) -> None:
         """Housekeeping (snapshots, refinement results and triggers) and publishing what else moved (loop
@@ -287,7 +281,7 @@ class GraphNode:
         They wait while input keeps coming (it is served first), up to ``zenoh.moved_poses_max_delay_s``; an
         overdue one then runs, one per step, so that no message waits behind both."""
         housekeeping = self.backend.housekeeping_due()
-        moved = self.backend.core.version != self._published_version
+        moved = self.backend.graph_version != self._published_version
         if not (housekeeping or moved):
             return
         now = time.monotonic()
@@ -326,12 +320,11 @@ class GraphNode:
     def _publish_poses(self) -> None:
         """Everything that changed since the last call, except the poses :meth:`_publish_new` has just sent at
         this very graph version."""
-        core = self.backend.core
-        if core.version == self._published_version:
+        if self.backend.graph_version == self._published_version:
             return
-        self._published_version = core.version
+        self._published_version = self.backend.graph_version
         self._moved_at = time.monotonic()
-        changes = core.changes()
+        changes = self.backend.moved()
         fresh_version, fresh = self._fresh
         if fresh_version != changes.version:  # a later version (an applied refinement) may have moved them
             fresh = set()
@@ -339,16 +332,14 @@ class GraphNode:
         self._publish_keys(changes.version, keys)
 
     def _publish_keys(self, version: int, keys: list[int]) -> None:
-        b = self.backend
-        for out in outputs.estimates(b.core, b.keys, b.submap_anchors, version, keys):
+        for out in self.backend.estimates(version, keys):
             self._put(self.keys.out(out.robot, out.kind), out.msg)
 
     def _publish_acks(self, force: bool = False) -> None:
         # A source that re-sends what is acknowledged already (a restarted front-end, the same stream run
         # again) lost the acks it had: it gets them again.
-        again, self.backend.duplicate_sources = self.backend.duplicate_sources, set()
-        for source, robot in list(self.backend.sources.items()):
-            seq = self.backend.acked(source)
+        again = self.backend.take_duplicate_sources()
+        for source, robot, seq in self.backend.ack_points():
             if seq >= 0 and (force or source in again or seq > self._acked.get(source, -1)):
                 self._acked[source] = seq
                 self._put(self.keys.out(robot, "ack"), Ack(source=source, seq=seq))
@@ -358,7 +349,7 @@ class GraphNode:
         s.update(
             uptime_s=time.time() - self._started,
             acked=dict(self._acked),
-            run_dir=str(self.backend.session.path) if self.backend.session else None,
+            run_dir=str(self.backend.run_dir) if self.backend.run_dir else None,
         )
         return s
 
@@ -501,7 +492,7 @@ def serve(
         session.close()
         raise
     try:
-        live = LiveRecording.open(rerun, backend.session.path if backend.session else None) if rerun else None
+        live = LiveRecording.open(rerun, backend.run_dir) if rerun else None
     except BaseException:
         session.close()
         backend.close()
@@ -511,10 +502,10 @@ def serve(
     signal.signal(signal.SIGINT, node.request_stop)
     signal.signal(signal.SIGTERM, node.request_stop)
     children: list[MappingProcess | BridgeProcess] = []
-    if mapping and endpoint is not None and backend.session is not None:
-        children.append(MappingProcess(backend.session.path, endpoint))
+    if mapping and endpoint is not None and backend.run_dir is not None:
+        children.append(MappingProcess(backend.run_dir, endpoint))
     if ros2 is not None and endpoint is not None:
-        preset = Path(ros2) if ros2 else (backend.session.path / CONFIG if backend.session else None)
+        preset = Path(ros2) if ros2 else (backend.run_dir / CONFIG if backend.run_dir else None)
         if preset is None:
             raise ValueError("--ros2 without a preset needs a run directory")
         children.append(BridgeProcess(preset, endpoint, cfg.zenoh.prefix))
