@@ -36,7 +36,7 @@ from factors.covariance import isotropic
 from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme, KeySchemeError
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
-from msn_backend.config import Config, Initialization, load_config
+from msn_backend.config import Config, Initialization
 from msn_backend.graph.core import Changes, GraphCore, GraphCoreError, UpdateResult
 from msn_backend.graph.latency import LatencySketch
 from msn_backend.graph.refine import (
@@ -67,12 +67,12 @@ from msn_backend.storage.journal import (
     CommitEntry,
     Journal,
     JournalContents,
-    JournalWriteError,
     MessageEntry,
     RefinementEntry,
     RefusalEntry,
 )
-from msn_backend.storage.session import CONFIG, KeyframeInfo, LoopAudit, SessionDir, Snapshot
+from msn_backend.storage.recorder import SessionRecorder
+from msn_backend.storage.session import KeyframeInfo, LoopAudit, SessionDir, Snapshot
 from msn_backend.submaps.allocation import AllocationReason, Allocator
 
 log = logging.getLogger(__name__)
@@ -164,8 +164,7 @@ class Backend:
 
     def __init__(self, cfg: Config, session: SessionDir | None, journal: Journal | None, *, workers: bool = True):
         self.cfg = cfg
-        self.session = session
-        self.journal = journal
+        self.recorder = SessionRecorder(session, journal, lambda message: self.emit(EventKind.STORAGE, message))
         self.core = GraphCore(cfg.graph)
         # Only a session that runs consistency checks can hold loops for them.
         self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
@@ -192,9 +191,6 @@ class Backend:
         self._waiting_for_keyframe: dict[tuple[str, int], float] = {}  # (source, seq) -> first refused (monotonic)
         self.duplicate_sources: set[str] = set()
         """Sources that re-sent something already acknowledged since the service last looked (it acks them again)."""
-        self.storage_error: str | None = None
-        """Why the journal cannot be written, while it cannot."""
-        self._snapshot_failing = False
         self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
         self._robots_with_prior: set[str] = set()
         self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
@@ -213,7 +209,6 @@ class Backend:
         self._check_ids: list[int] = []  # loop ids of the candidates of the consistency check in flight
         self._pooled_seen = 0  # the closer's pooled count at the last commit
         self._verdict_waiting = False  # loops a check put in wait for an update (see commit_wanted)
-        self._journal_entries = 0
         self._ack_points: deque[tuple[int, dict[str, int]]] = deque()  # (journal entries, contiguous seqs)
         self._acked: dict[str, int] = {}
         self._closed = False
@@ -224,6 +219,19 @@ class Backend:
         self.uncommitted_keyframes = 0
         """...and how many of them were keyframes (the rest only relate poses the graph has)."""
 
+    @property
+    def session(self) -> SessionDir | None:
+        return self.recorder.session
+
+    @property
+    def journal(self) -> Journal | None:
+        return self.recorder.journal
+
+    @property
+    def storage_error(self) -> str | None:
+        """Why the journal cannot be written, while it cannot."""
+        return self.recorder.error
+
     # -- lifecycle ----------------------------------------------------------------------------------------
 
     @classmethod
@@ -231,9 +239,8 @@ class Backend:
         """A new session; ``run_dir=None`` keeps nothing on disk (tests, throw-away benchmarks)."""
         if run_dir is None:
             return cls(cfg, None, None, workers=workers)
-        session = SessionDir.create(run_dir, cfg, overwrite=overwrite)
-        journal = Journal(session.journal_path, cfg.storage.fsync, min_interval_s=cfg.storage.fsync_interval_ms / 1e3)
-        return cls(cfg, session, journal, workers=workers)
+        recorder = SessionRecorder.create(run_dir, cfg, overwrite=overwrite)
+        return cls(cfg, recorder.session, recorder.journal, workers=workers)
 
     @classmethod
     def resume(cls, run_dir: str | Path, cfg: Config | None = None, *, workers: bool = True, progress=None) -> Backend:
@@ -242,13 +249,8 @@ class Backend:
         The session's own ``config.yaml`` is used unless ``cfg`` is given: the same journal under the same
         config gives the same graph. ``progress(done, total)``: called as journal entries are replayed.
         """
-        session = SessionDir.open(run_dir)
-        if cfg is None:
-            cfg = load_config(session.path / CONFIG)
-        journal, contents = Journal.open_existing(
-            session.journal_path, cfg.storage.fsync, min_interval_s=cfg.storage.fsync_interval_ms / 1e3
-        )
-        backend = cls(cfg, session, journal, workers=workers)
+        recorder, cfg, contents = SessionRecorder.open(run_dir, cfg)
+        backend = cls(cfg, recorder.session, recorder.journal, workers=workers)
         backend.replay(contents, progress)
         return backend
 
@@ -280,7 +282,7 @@ class Backend:
                     self._apply_refusal(entry)
         finally:
             self._replaying = False
-        self._journal_entries = len(contents.entries)
+        self.recorder.entries = len(contents.entries)
         # What the journal's tail left uncommitted goes in now, journaled like any commit: it decides loops, and
         # a verdict journaled after it refers to them as it left them (unjournaled, the next replay reached that
         # verdict with the loops still waiting, and it put them in twice).
@@ -331,8 +333,7 @@ class Backend:
                 self.session.write_summary(summary)
             except OSError as exc:  # the journal has it all: serve --resume writes them again
                 log.error("cannot write the session's trajectories and summary: %s", exc)
-        if self.journal is not None:
-            self.journal.close()
+        self.recorder.close()
         return summary
 
     def _final_refinement(self) -> None:
@@ -360,8 +361,7 @@ class Backend:
         if worker is not None:
             worker.kill()
             worker.close(cancel=True)
-        if self.journal is not None:
-            self.journal.close()
+        self.recorder.close()
 
     def wait_ready(self) -> None:
         """Block until the refinement worker has booted (its imports take a core for a second or so)."""
@@ -405,8 +405,8 @@ class Backend:
             self.stats.duplicates += 1
             self.duplicate_sources.add(msg.source)
             return SubmitStatus.DUPLICATE
-        if self.journal is not None and not self._replaying and not self._storage_ok():
-            exc = InputRejected(msg, "storage", f"{self.storage_error}; not acknowledged, send it again", final=False)
+        if self.recorder.recording and not self._replaying and not self.recorder.takes_input():
+            exc = InputRejected(msg, "storage", f"{self.recorder.error}; not acknowledged, send it again", final=False)
             self._refuse(msg, digest, exc)
             raise exc
         try:
@@ -422,8 +422,8 @@ class Backend:
         except (InputRejected, SchemaError) as exc:
             self._refuse(msg, digest, exc)
             raise
-        if self.journal is not None and not self._replaying:
-            self._append(MessageEntry(type(msg).__name__, raw))
+        if self.recorder.recording and not self._replaying:
+            self.recorder.append(MessageEntry(type(msg).__name__, raw))
         self._accept(msg, digest, records, keyframe)
         return SubmitStatus.ACCEPTED
 
@@ -480,8 +480,8 @@ class Backend:
             msg.source, msg.seq, msg.robot, type(msg).__name__, digest, getattr(exc, "field", ""),
             getattr(exc, "reason", str(exc)), msg.id if isinstance(msg, Keyframe) else -1,
         )  # fmt: skip
-        if self.journal is not None:
-            self._append(entry)
+        if self.recorder.recording:
+            self.recorder.append(entry)
         self._apply_refusal(entry)
 
     def _apply_refusal(self, entry: RefusalEntry) -> None:
@@ -500,41 +500,6 @@ class Backend:
             field=getattr(exc, "field", ""),
             final=int(getattr(exc, "final", True)),
         )
-
-    def _append(self, entry) -> None:
-        """Journal one entry. A write that fails (a full disk) keeps it buffered, in order (see
-        :meth:`Journal.append`): the entry counts, new input is refused until the journal can be written."""
-        try:
-            self.journal.append(entry)
-        except JournalWriteError as exc:
-            self._storage_failed(exc)
-        self._journal_entries += 1
-
-    def _storage_failed(self, exc: Exception) -> None:
-        if self.storage_error is None:
-            log.error("%s; new input is refused (unacknowledged) until it can be written again", exc)
-            self.emit(EventKind.STORAGE, f"{exc}; new input is refused (unacknowledged) until it can be written again")
-        self.storage_error = str(exc)
-
-    def _storage_ok(self) -> bool:
-        """Whether the journal takes input: after a failure, whether what it buffered can be written now."""
-        if self.storage_error is None:
-            return True
-        try:
-            self.journal.sync()
-        except JournalWriteError as exc:
-            self.storage_error = str(exc)
-            return False
-        self.storage_error = None
-        log.warning("the journal can be written again; taking input")
-        self.emit(EventKind.STORAGE, "the journal can be written again; taking input")
-        return True
-
-    def _sync_async(self) -> None:
-        try:
-            self.journal.sync_async()
-        except JournalWriteError as exc:
-            self._storage_failed(exc)
 
     # -- loop closure -------------------------------------------------------------------------------------
 
@@ -852,10 +817,10 @@ class Backend:
         t0 = time.perf_counter()
         self.uncommitted = self.uncommitted_keyframes = 0
         self._verdict_waiting = False
-        journaling = self.journal is not None and not self._replaying
+        journaling = self.recorder.recording and not self._replaying
         if journaling:  # group commit: the disk works while iSAM2 does
-            self._sync_async()
-            self._ack_points.append((self.journal.appended, dict(self.seqs.contiguous)))
+            self.recorder.sync_async()
+            self._ack_points.append((self.recorder.appended, dict(self.seqs.contiguous)))
         had_loops = self.loops.pending > 0
         accepted = self._decide_loops(flush=self._flush_loops) if had_loops else []
         ready, values = self._initial_values()
@@ -869,7 +834,7 @@ class Backend:
             self._emit_recoveries(result)
             self.stats.updates += 1
         if journaling and (result is not None or had_loops or quarantined):  # loop decisions happen at commits
-            self._append(CommitEntry(self.core.version, quarantined))
+            self.recorder.append(CommitEntry(self.core.version, quarantined))
         if result is not None and not self._replaying:
             self.latency.add(time.perf_counter() - t0)
             self._pending_housekeeping = True
@@ -1109,8 +1074,8 @@ class Backend:
         applied = proposed < current * threshold
         self.schedule.back_off(applied)
         if applied:
-            if self.journal is not None:
-                self._append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
+            if self.recorder.recording:
+                self.recorder.append(RefinementEntry(reply.keys, reply.poses, reply.final_error, reply.initialization))
             self._emit_recoveries(self.core.reseed(candidate))
             self.stats.refinements_applied += 1
         self.emit(
@@ -1226,8 +1191,8 @@ class Backend:
             check_limit=reply.limit,
         )
         before = self.core.measured_error()
-        if self.journal is not None:
-            self._append(entry)
+        if self.recorder.recording:
+            self.recorder.append(entry)
         self._apply_decisions(entry)
         self.schedule.back_off(applied=True)
         self.stats.refinements_applied += 1
@@ -1313,7 +1278,7 @@ class Backend:
         keys, poses = pose_rows(self.core.estimate())
         return Snapshot(
             graph_version=self.core.version,
-            journal_entries=self._journal_entries,
+            journal_entries=self.recorder.entries,
             robots=self.keys.robots,
             keyframes=[KeyframeInfo(k.robot, k.id, k.key, k.stamp_ns) for k in self.keyframes.values()],
             records=self.core.records,
@@ -1324,17 +1289,7 @@ class Backend:
         )
 
     def write_snapshot(self) -> None:
-        """A snapshot is a cache of the journal: one that cannot be written (a full disk) is skipped, and said
-        once until one is written again."""
-        try:
-            self.session.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
-        except OSError as exc:
-            if not self._snapshot_failing:
-                log.error("cannot write a snapshot: %s", exc)
-                self.emit(EventKind.STORAGE, f"cannot write a snapshot: {exc}")
-            self._snapshot_failing = True
-            return
-        self._snapshot_failing = False
+        self.recorder.write_snapshot(self.snapshot(), self.cfg.storage.snapshots_kept)
 
     def trajectories(self) -> dict[str, tuple[list[int], np.ndarray]]:
         """Per robot, keyframe stamps and [x y z qx qy qz qw] rows, ordered by stamp."""
@@ -1357,7 +1312,7 @@ class Backend:
     @property
     def run_dir(self) -> Path | None:
         """The session directory (None: an in-memory backend)."""
-        return self.session.path if self.session is not None else None
+        return self.recorder.run_dir
 
     @property
     def graph_version(self) -> int:
@@ -1392,21 +1347,17 @@ class Backend:
 
     def acked(self, source: str) -> int:
         """Highest contiguous seq of ``source`` that is durable in the journal: what an Ack may cover."""
-        if self.journal is None:
+        if not self.recorder.recording:
             return self.seqs.contiguous.get(source, -1)
-        self._sync_async()  # whoever waits for acks keeps the group commit moving
-        durable = self.journal.durable
+        self.recorder.sync_async()  # whoever waits for acks keeps the group commit moving
+        durable = self.recorder.durable
         while self._ack_points and self._ack_points[0][0] <= durable:
             self._acked = self._ack_points.popleft()[1]
         return self._acked.get(source, -1)
 
     def flush(self) -> None:
         """Make everything journaled so far durable (and acknowledgeable) now, where the disk lets it."""
-        if self.journal is not None:
-            try:
-                self.journal.sync()
-            except JournalWriteError as exc:
-                self._storage_failed(exc)
+        self.recorder.sync()
 
     def _error(self, max_age_s: float) -> float:
         version, error, at = self._error_cache
