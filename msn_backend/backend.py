@@ -162,9 +162,20 @@ def _audit(lp: Loop) -> LoopAudit:
 class Backend:
     """One session of the graph node. Use :meth:`create` or :meth:`resume`; call :meth:`close` at the end."""
 
-    def __init__(self, cfg: Config, session: SessionDir | None, journal: Journal | None, *, workers: bool = True):
+    def __init__(
+        self,
+        cfg: Config,
+        session: SessionDir | None,
+        journal: Journal | None,
+        *,
+        workers: bool = True,
+        recorder: SessionRecorder | None = None,
+    ):
+        """``recorder``: the session's, as :meth:`create` and :meth:`resume` open it (else one of ``session`` and
+        ``journal``)."""
         self.cfg = cfg
-        self.recorder = SessionRecorder(session, journal, lambda message: self.emit(EventKind.STORAGE, message))
+        self.recorder = recorder if recorder is not None else SessionRecorder(session, journal)
+        self.recorder.on_storage = lambda message: self.emit(EventKind.STORAGE, message)
         self.core = GraphCore(cfg.graph)
         # Only a session that runs consistency checks can hold loops for them.
         self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
@@ -240,7 +251,7 @@ class Backend:
         if run_dir is None:
             return cls(cfg, None, None, workers=workers)
         recorder = SessionRecorder.create(run_dir, cfg, overwrite=overwrite)
-        return cls(cfg, recorder.session, recorder.journal, workers=workers)
+        return cls(cfg, None, None, workers=workers, recorder=recorder)
 
     @classmethod
     def resume(cls, run_dir: str | Path, cfg: Config | None = None, *, workers: bool = True, progress=None) -> Backend:
@@ -250,7 +261,7 @@ class Backend:
         config gives the same graph. ``progress(done, total)``: called as journal entries are replayed.
         """
         recorder, cfg, contents = SessionRecorder.open(run_dir, cfg)
-        backend = cls(cfg, recorder.session, recorder.journal, workers=workers)
+        backend = cls(cfg, None, None, workers=workers, recorder=recorder)
         backend.replay(contents, progress)
         return backend
 

@@ -232,7 +232,7 @@ def check(
         if t < limit:
             return d2
         inside = set(inliers)
-        border = sorted(
+        border = sorted(  # the most plausible first: the time share may cut the rest
             (i for i, v in enumerate(d2) if i not in inside and t < v <= BORDERLINE * t), key=d2.__getitem__
         )
         if not border or time.perf_counter() > innovation_deadline:

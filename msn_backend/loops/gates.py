@@ -37,8 +37,8 @@ def variance_factor(d2_sorted: list[float], dof: int = 6) -> float:
     with at least a quarter true loops it is theirs. A mixture does not look like one chi-square either (true
     loops small, false ones spread over orders of magnitude: CSAIL with 500 false loops has its 10 % at 2e-4 and
     its 50 % at 200), and then no factor is taken. On the KITTI simulator with half its candidates false and
-    honest covariances the factor stays 1. Understated scales are left to the consistency check's fence
-    (:func:`msn_backend.loops.consistency.threshold`).
+    honest covariances the factor stays 1. Overstated covariances (a factor below 1) are left to the consistency
+    check's fence (:func:`msn_backend.loops.consistency.threshold`).
     """
     n = len(d2_sorted)
     if n < NOISE_MIN_LOOPS:
