@@ -29,7 +29,7 @@ class SessionRecorder:
         self.journal = journal
         self.on_storage = on_storage
         self.entries = 0
-        """Entries journaled (or buffered) so far, replayed ones included."""
+        """Entries journaled (or buffered) so far, replayed ones included (the replay counts those)."""
         self.error: str | None = None
         """Why the journal cannot be written, while it cannot."""
         self._snapshot_failing = False
@@ -48,9 +48,7 @@ class SessionRecorder:
         journal, contents = Journal.open_existing(
             session.journal_path, cfg.storage.fsync, min_interval_s=_interval_s(cfg)
         )
-        recorder = cls(session, journal)
-        recorder.entries = len(contents.entries)
-        return recorder, cfg, contents
+        return cls(session, journal), cfg, contents
 
     @property
     def recording(self) -> bool:
