@@ -47,7 +47,7 @@ from msn_backend.graph.refine import (
     refine_graph,
     reply_from_outcome,
 )
-from msn_backend.loops import consistency, gates
+from msn_backend.loops import consistency
 from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
 from msn_backend.loops.verify import FeatureSet
 from msn_backend.node import outputs
@@ -1224,7 +1224,7 @@ class Backend:
     def _residual_d2(self, lp: Loop) -> float:
         """The loop's residual against the estimate, from its newer end (the same whichever way it was sent)."""
         o = lp.oriented
-        return gates.residual_d2(o.T_new_old, o.cov, self.core.pose(o.key_new).between(self.core.pose(o.key_old)))
+        return o.residual_d2(self.core.pose(o.key_new).between(self.core.pose(o.key_old)))
 
     def _disagrees(self, lp: Loop, limit: float) -> bool:
         return self._residual_d2(lp) > limit

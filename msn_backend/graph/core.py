@@ -114,6 +114,9 @@ class GraphCore:
         # that adds it. Their estimate is that point retracted by the mean of their marginal, which the Bayes
         # tree gives from the cliques near its root (the new keys sit there), not from a back-substitution.
         self._fresh: dict[int, gtsam.Pose3] = {}
+        # Poses asked for since the estimate last changed: one update's loops share their newer end, and the gate,
+        # the post-check and the outputs each ask for it. Cleared wherever _fresh is.
+        self._poses: dict[int, gtsam.Pose3] = {}
         # The reorder rule (see _reorder_due): re-eliminations right after the last rebuild, and the excess since.
         self._baseline: list[int] = []
         self._excess = 0.0
@@ -139,10 +142,16 @@ class GraphCore:
         asks for its newest pose (to initialize the next one, to publish it) leaves that work to the
         relinearization steps, which do it once for ten updates, or to :meth:`settle` when there is time.
         """
+        T = self._poses.get(key)
+        if T is not None:
+            return T
         theta = self._fresh.get(key) if len(self._fresh) <= MARGINAL_MAX_NEW_KEYS else None
         if theta is None:
-            return self._isam.calculateEstimatePose3(key)
-        return theta.retract(self._isam.marginalFactor(key).solve(_NO_PARENTS).at(key))
+            T = self._isam.calculateEstimatePose3(key)
+        else:
+            T = theta.retract(self._isam.marginalFactor(key).solve(_NO_PARENTS).at(key))
+        self._poses[key] = T
+        return T
 
     def settle(self) -> None:
         """Run iSAM2's pending back-substitution now, for a caller with time to spare.
@@ -237,7 +246,7 @@ class GraphCore:
         slots_to_remove = [self._slot[rid] for rid in remove]
         recoveries: list[int] = []
         reeliminated = 0
-        self._fresh = {}
+        self._fresh, self._poses = {}, {}
         try:
             result = self._isam.update(graph, values, slots_to_remove)
         except RuntimeError as exc:
@@ -259,7 +268,7 @@ class GraphCore:
                 self._records[r.id] = r
                 self._slot[r.id] = slot
             self._drop(remove)
-            self._fresh = new_values
+            self._fresh, self._poses = new_values, {}
             reeliminated = result.getVariablesReeliminated()
         self._add_keys(new_values)
         if self._reorder_due(reeliminated):
@@ -282,7 +291,7 @@ class GraphCore:
         indeterminant system was damped near."""
         params = gtsam.ISAM2UpdateParams()
         params.force_relinearize = True
-        self._fresh = {}
+        self._fresh, self._poses = {}, {}
         recoveries: list[int] = []
         for _ in range(iterations):
             try:
@@ -316,7 +325,7 @@ class GraphCore:
         params = gtsam.ISAM2UpdateParams()
         params.constrainedKeys = last
         isam = gtsam.ISAM2(isam2_params(self.cfg))
-        self._fresh = {}
+        self._fresh, self._poses = {}, {}
         self._baseline, self._excess = [], 0.0
         result = isam.update(graph, used, params)
         self._isam = isam

@@ -77,6 +77,15 @@ class Oriented:
     key_old: int
     T_new_old: gtsam.Pose3
     cov: np.ndarray
+    info: np.ndarray | None = field(init=False, repr=False)
+    """``cov`` inverted once: every update's post-check scores the loop again."""
+
+    def __post_init__(self) -> None:
+        self.info = gates.information(self.cov)
+
+    def residual_d2(self, T_est_new_old: gtsam.Pose3) -> float:
+        """:func:`gates.residual_d2` of the measurement against an estimate of T_new_old."""
+        return gates.residual_d2_info(self.T_new_old, self.info, T_est_new_old)
 
 
 @dataclass
@@ -355,7 +364,7 @@ class LoopCloser:
         """
         o = lp.oriented
         T_est = view.pose(o.key_new).between(view.pose(o.key_old))
-        d2 = gates.residual_d2(o.T_new_old, o.cov, T_est)
+        d2 = o.residual_d2(T_est)
         lp.numbers["residual_d2"] = d2
         chain = self._chain_covariance(o)
         if chain is not None:

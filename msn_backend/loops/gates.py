@@ -79,6 +79,23 @@ def residual_d2(z: gtsam.Pose3, cov: np.ndarray, T_est: gtsam.Pose3) -> float:
     return mahalanobis_d2(gtsam.Pose3.Logmap(T_est.between(z)), cov)
 
 
+def information(cov: np.ndarray) -> np.ndarray | None:
+    """The inverse of a covariance, for a measurement scored many times; None where ``cov`` is singular."""
+    cov = 0.5 * (cov + cov.T)
+    try:
+        return np.linalg.inv(cov)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def residual_d2_info(z: gtsam.Pose3, info: np.ndarray | None, T_est: gtsam.Pose3) -> float:
+    """:func:`residual_d2` with the covariance already inverted (None: singular, so no agreement)."""
+    if info is None:
+        return float("inf")
+    e = gtsam.Pose3.Logmap(T_est.between(z))
+    return float(e @ info @ e)
+
+
 def gate_d2(z: gtsam.Pose3, cov_z: np.ndarray, T_est: gtsam.Pose3, cov_est: np.ndarray) -> float:
     """The same with both uncertainties: the measurement's and the estimate's."""
     return residual_d2(z, cov_z + cov_est, T_est)
