@@ -190,8 +190,26 @@ class Scorer:
         start = odometry_values(clean, key)
         self.graph = file_graph(clean, key, start)
         self.optimum, self.attempts = best_optimum(self.graph, start)
+        self._set_reference()
+
+    def _set_reference(self) -> None:
         self.optimum_error = self.graph.error(self.optimum)
         self._ref = np.stack([self.optimum.atPose3(k).matrix() for k in self.keys])
+
+    def consider(self, name: str, start: gtsam.Values) -> None:
+        """One more start for the clean graph's optimum: LM from ``start`` (the backend's own run of the clean
+        graph), kept where it ends lower. MIT's odometry and chordal starts end at 385.12 (chordal throws) while
+        its optimum is 20.60: divided by the former, a ratio flatters every estimate 19 times."""
+        try:
+            values = _lm(self.graph, start)
+        except RuntimeError as exc:
+            self.attempts[name] = f"failed: {first_line(exc)}"
+            return
+        err = self.graph.error(values)
+        self.attempts[name] = f"{err:.9g}"
+        if err < self.optimum_error:
+            self.optimum = values
+            self._set_reference()
 
     def __call__(self, values: gtsam.Values) -> Score:
         est = np.stack([values.atPose3(k).matrix() for k in self.keys])
@@ -289,7 +307,7 @@ def run(
     accepted = [lp for lp in loops if lp.status is LoopStatus.ACCEPTED]
     accepted_false = sum(lp.origin.seq in false_seqs for lp in accepted)
     accepted_true = len(accepted) - accepted_false
-    ours, ours_live = score(backend.core.estimate()), score(live)
+    estimate = backend.core.estimate()
     by_layer: dict[str, int] = {}
     for lp in loops:
         if lp.status is LoopStatus.REJECTED:
@@ -299,6 +317,9 @@ def run(
     t0 = time.perf_counter()
     clean_backend, _, clean_summary, _ = _stream(clean, cfg, None)
     clean_s = time.perf_counter() - t0
+    clean_estimate = clean_backend.core.estimate()
+    score.consider("clean_run", clean_estimate)  # before anything is scored: one reference for every figure
+    ours, ours_live = score(estimate), score(live)
     out = {
         "benchmark": "robust",
         "dataset": path.name,
@@ -323,7 +344,7 @@ def run(
         "p99_update_ms": summary["p99_update_ms"],
         "clean_p99_update_ms": clean_summary["p99_update_ms"],
         "p99_ratio": summary["p99_update_ms"] / clean_summary["p99_update_ms"],
-        "clean_run_error_ratio": score(clean_backend.core.estimate()).error_ratio,
+        "clean_run_error_ratio": score(clean_estimate).error_ratio,
         "optimum_error": score.optimum_error,
         "optimum_attempts": score.attempts,
         "ours_total_s": ours_s,
