@@ -1136,12 +1136,11 @@ class Backend:
         proposed = [lp.status in (LoopStatus.HELD, LoopStatus.PENDING) or lp.layer is LoopLayer.PCM for lp in loops]
         return base, records, accepted, proposed, [lp.loop_id for lp in loops]
 
-    def _check_params(self) -> tuple[float, float, float, float, float]:
-        """DCS phi, the limit on residual d2 (the gate's chi-square quantile), the fence, the time budget and the loops'
-        noise scale."""
+    def _check_params(self) -> tuple[float, float, float, float]:
+        """DCS phi, the limit on residual d2 (the gate's chi-square quantile), the fence and the time budget."""
         c = self.cfg.loops
         scale = self.loops.noise_scale  # DCS's phi is in d2 units too
-        return c.consistency_phi * scale, self.loops.gate_threshold, c.consistency_fence, c.consistency_budget_s, scale
+        return c.consistency_phi * scale, self.loops.gate_threshold, c.consistency_fence, c.consistency_budget_s
 
     def _final_check(self) -> None:
         """The consistency check at the end of a session, unless every measured loop is in the graph and agrees
@@ -1151,7 +1150,7 @@ class Backend:
             return
         base, candidates, accepted, proposed, ids = check
         estimate = self.core.estimate()
-        phi, limit, fence, budget_s, scale = self._check_params()
+        phi, limit, fence, budget_s = self._check_params()
         if all(accepted):
             d2 = [consistency.residual_d2(r, estimate) for r in candidates]
             if max(d2) <= consistency.threshold(d2, limit, fence):
@@ -1159,7 +1158,7 @@ class Backend:
         rc = self.cfg.refinement
         out = refine_checked(
             base, candidates, accepted, proposed, estimate, phi, limit, fence, rc.max_iterations, rc.relative_error_tol,
-            budget_s, chordal=True, noise_scale=scale,
+            budget_s, chordal=True,
         )  # fmt: skip
         self._check_ids = ids
         self._handle_reply(reply_from_outcome(out), final=True)

@@ -48,7 +48,6 @@ class RefineRequest(msgspec.Struct):
     consistency_limit: float = 22.46
     consistency_fence: float = 50.0
     consistency_budget_s: float = 120.0
-    consistency_noise_scale: float = 1.0
     guess_keys: list[int] = []
     guesses: bytes = b""
     """(N, 7) front-end poses for the guess start, in the order of ``guess_keys``."""
@@ -356,7 +355,6 @@ def refine_checked(
     relative_error_tol: float = 1e-7,
     budget_s: float = float("inf"),
     chordal: bool = False,
-    noise_scale: float = 1.0,
 ) -> RefineOutcome:
     """The consistency check over ``candidates`` (see :mod:`msn_backend.loops.consistency`) as a refinement.
 
@@ -382,7 +380,7 @@ def refine_checked(
     try:
         v = consistency.check(
             base, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations, relative_error_tol,
-            budget_s, all_starts, noise_scale,
+            budget_s, all_starts,
         )  # fmt: skip
     except consistency.ConsistencyError as exc:
         return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, str(exc))
@@ -460,7 +458,7 @@ def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
             out = refine_checked(
                 req.records, req.candidates, req.accepted, req.proposed, initial, req.consistency_phi,
                 req.consistency_limit, req.consistency_fence, req.max_iterations, req.relative_error_tol,
-                req.consistency_budget_s, noise_scale=req.consistency_noise_scale,
+                req.consistency_budget_s,
             )  # fmt: skip
         else:
             guesses = None
@@ -531,11 +529,11 @@ class RefinementWorker:
         candidates: list[FactorRecord] = (),
         accepted: list[bool] = (),
         proposed: list[bool] = (),
-        check: tuple[float, float, float, float, float] = (1.0, 22.46, 50.0, 120.0, 1.0),
+        check: tuple[float, float, float, float] = (1.0, 22.46, 50.0, 120.0),
         guesses: gtsam.Values | None = None,
     ) -> int:
         """A solve of ``records``; with ``candidates`` (loops), the consistency check over them instead, with
-        ``check`` = (DCS phi, limit, fence, budget, noise scale) of :func:`msn_backend.loops.consistency.check`."""
+        ``check`` = (DCS phi, limit, fence, budget) of :func:`msn_backend.loops.consistency.check`."""
         if self.busy:
             raise RuntimeError("a refinement is already running")
         if not self._proc.is_alive():
@@ -557,7 +555,6 @@ class RefinementWorker:
             consistency_limit=check[1],
             consistency_fence=check[2],
             consistency_budget_s=check[3],
-            consistency_noise_scale=check[4],
             guess_keys=guess_keys,
             guesses=guess_poses.tobytes(),
             starts_budget_s=self.cfg.starts_budget_s,

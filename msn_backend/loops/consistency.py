@@ -54,11 +54,6 @@ ARRIVAL_SHARE = 0.5
 """The arrival-order start is tried when the best proposal leaves out more than this share of the held loops."""
 CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
-STRAIN_FACTOR = 3.0
-"""A proposal's solution is implausible where its squared residuals add up to more than this many times their
-degrees of freedom (times the loops' noise scale): each loop in it agrees, but the odometry is bent far beyond its
-covariance (see :attr:`_Proposal.plausible`). Above the noise scale's dead zone (2), so that a graph whose
-covariances are a little overconfident, and which therefore gets no scale, still passes at its optimum."""
 
 
 @dataclass
@@ -151,25 +146,6 @@ class _Proposal:
     """What costs: each candidate's residual d2 at ``values``. The innovation d2 is smaller (it allows for where
     the rest of the graph is uncertain); priced at it, leaving a true loop out came out cheaper than the optimum
     with it (smallGrid3D: two true loops out at 517.47 against the full optimum's 517.93)."""
-    strain_bound: float = float("inf")
-    """What :attr:`strain` may reach for the solution to be plausible."""
-
-    @property
-    def strain(self) -> float:
-        """Sum of squared whitened residuals of the base and the inliers at ``values`` (twice the GTSAM error)."""
-        return 2.0 * self.base_error + float(sum(self.residual[i] for i in self.inliers))
-
-    @property
-    def plausible(self) -> bool:
-        """Whether the solution as a whole passes a chi-square test of the graph's joint consistency (as RRR's
-        global check), with slack: squared residuals within ``STRAIN_FACTOR`` times their degrees of freedom.
-
-        The cost alone is fooled where the odometry is weak: on MIT (a heading sigma of 3 degrees a step) each of
-        500 random false loops bends the map by less than its outlier price, so a solution with 493 of them in
-        cost less (7698) than the true one with 20 in and 500 out (11250), at a strain 4.8 times its degrees of
-        freedom. The true one strains 0.3 times.
-        """
-        return self.strain <= self.strain_bound
 
     @property
     def agreeing(self) -> int:
@@ -203,7 +179,6 @@ def check(
     relative_error_tol: float = 1e-7,
     budget_s: float = float("inf"),
     all_starts: dict[str, gtsam.Values] | None = None,
-    noise_scale: float = 1.0,
 ) -> Verdict:
     """Classify ``candidates`` (loop records) against ``base`` (everything else) and each other.
 
@@ -220,9 +195,6 @@ def check(
     ``all_starts``: more starts for the solve of all candidates (by name; the final check passes the chordal
     relaxation: a graph whose live map is mostly odometry, a fast stream of GTSAM's sphere_bignoise_vertex3,
     leaves LM from the estimate in a basin where 76 true loops disagree).
-    ``noise_scale``: the loops' variance factor (``limit`` and ``phi`` already carry it), which scales what a
-    plausible solution may strain (:attr:`_Proposal.plausible`); the lowest cost among the plausible proposals wins,
-    among all of them only where none is.
     Raises :class:`ConsistencyError` when no proposal could be solved.
     """
     t0 = time.perf_counter()
@@ -331,19 +303,11 @@ def check(
     # judged by its own spread it would pass them all.
     t = min(threshold(d2, limit, fence) for _, _, d2 in starts)
 
-    n_keys = initial.size()
-
     def solved(name: str, inliers: list[int], start: gtsam.Values, cap: int = PROPOSAL) -> _Proposal:
         values = lm_of(base + [candidates[i] for i in inliers], start, cap)
         residual = residuals(values)
         d2 = innovations(inliers, values, residual, t)
-        dof = 6 * max(1, len(base) + len(inliers) - n_keys)  # every record is a Pose3 factor
-        bound = STRAIN_FACTOR * noise_scale * dof
-        return _Proposal(name, inliers, values, d2, t, base_graph.error(values), residual, bound)
-
-    def lead() -> float:
-        """The cost to beat: the best plausible proposal's (none yet: nothing is far behind)."""
-        return min((p.cost for p in proposals if p.plausible), default=float("inf"))
+        return _Proposal(name, inliers, values, d2, t, base_graph.error(values), residual)
 
     def start_cost(values: gtsam.Values, d2: list[float]) -> float:
         return base_graph.error(values) + 0.5 * float(np.minimum(d2, OUTLIER_COST * t).sum())
@@ -362,7 +326,7 @@ def check(
         try:
             for _ in range(CLASSIFY_ROUNDS):  # grow: what agrees with this solution, next
                 prop = solved(name, inliers, best.values if best else values)
-                if prop.cost > ABANDON * lead():
+                if proposals and prop.cost > ABANDON * min(p.cost for p in proposals):
                     best = prop  # far behind a proposal already made: not worth its solves
                     break
                 if best is not None and prop.cost >= best.cost:
@@ -371,7 +335,7 @@ def check(
                 inliers = [i for i, v in enumerate(prop.d2) if v <= t]
                 if inliers == prop.inliers or time.perf_counter() > deadline:
                     break
-            behind = best is not None and best.cost > ABANDON * lead()
+            behind = bool(proposals) and best is not None and best.cost > ABANDON * min(p.cost for p in proposals)
             for _ in range(PRUNE_TRIALS if t < limit and not behind else 0):
                 # Prune: where covariances are overstated (the fence binds), a loop that agrees only barely may be
                 # a false one holding the solution where true ones cannot agree. Out it goes while the cost falls.
@@ -391,9 +355,8 @@ def check(
         except RuntimeError as exc:
             attempts[name] = f"failed: {first_line(exc)}"
         if best is not None:
-            implausible = "" if best.plausible else f", implausible: strain {best.strain:.4g} > {best.strain_bound:.4g}"
             attempts[name] = (
-                f"{best.agreeing} of {len(candidates)} loops agree, cost {best.cost:.6g}{implausible}"
+                f"{best.agreeing} of {len(candidates)} loops agree, cost {best.cost:.6g}"
                 f" ({time.perf_counter() - started:.2f} s)"
             )
             proposals.append(best)
@@ -401,17 +364,13 @@ def check(
     starts.sort(key=lambda s: start_cost(s[1], s[2]))  # the most promising first; stable: the live set on ties
     for name, values, d2 in starts:
         propose(name, values, d2)
-
     # The fallback start: the live map far behind (a fast stream, the check at its end) shows every other start a
     # drift that no held loop agrees with, and no set grows from there (the KITTI 05 simulator: the live set won,
     # 618 of 627 true loops refused). Grown by the held loops in the order they came, the live set follows what
     # the live map would have done. Only then: as one start among the others it won on smallGrid3D, now and then,
     # with four true loops out.
-    def pool() -> list[_Proposal]:
-        return [p for p in proposals if p.plausible] or proposals
-
     if proposals and len(more) > ARRIVAL_CHUNK:
-        leading = min(pool(), key=lambda p: p.cost)
+        leading = min(proposals, key=lambda p: p.cost)
         if sum(leading.d2[i] > t for i in more) > ARRIVAL_SHARE * len(more):
             before = len(starts)
             attempt("arrival", lambda: in_arrival_order(live, more))
@@ -419,8 +378,8 @@ def check(
                 propose(*starts[-1])
     if not proposals:
         raise ConsistencyError(f"no proposal could be solved: {attempts}")
-    best = min(pool(), key=lambda p: p.cost)  # the first of equals: the live set
-    unanimous = [p for p in pool() if p.agreeing == len(candidates) and len(p.inliers) == len(candidates)]
+    best = min(proposals, key=lambda p: p.cost)  # the first of equals: the live set
+    unanimous = [p for p in proposals if p.agreeing == len(candidates) and len(p.inliers) == len(candidates)]
     if unanimous and t >= limit:
         # Every loop in and every one agreeing with its own covariance leaves nothing to call an outlier. The
         # cost would still trade the odometry's strain for loops, and where the all-loop solve sits in a poor
@@ -443,7 +402,7 @@ def check(
         # In only if it agrees once in: a false local loop (two poses a few steps apart said to coincide) bends
         # the map a little and lowers the cost while it still disagrees (CSAIL: d2 33.6 -> 14.3 against a
         # threshold of 11.4; two such loops put a third on the map's error).
-        if tried.cost < best.cost and tried.residual[i] <= t and (tried.plausible or not best.plausible):
+        if tried.cost < best.cost and tried.residual[i] <= t:
             best = tried
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"

@@ -285,13 +285,10 @@ def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
     assert result["loop_recall"] == 1.0
 
 
-def test_a_solution_that_bends_weak_odometry_to_fit_false_loops_loses(cfg):
-    """MIT (a heading sigma of 3 degrees a step) with 500 random false loops: each bends the map by less than the
-    price of calling it an outlier, so the solution with 493 of them in cost least while straining its squared
-    residuals to 4.8 times their degrees of freedom. It took in 486 false loops; the check's joint chi-square test
-    (``consistency.STRAIN_FACTOR``) keeps such a solution from winning. The benchmark's reference is MIT's best
-    known optimum (20.60), not the 385.12 that LM from odometry reaches (chordal throws)."""
-    path = data_file("posegraphs/MIT/MIT.g2o")
-    result = robust.run(path, cfg, robust.OutlierKind.RANDOM, 500, 0, with_baselines=False)
-    assert result["accepted_false"] <= 10
+def test_the_benchmark_divides_by_the_best_known_optimum_of_the_clean_graph(cfg):
+    """MIT: LM from its odometry ends at 385.12 and chordal throws, while its optimum is 20.60 (the backend's own
+    run of the clean graph finds it); divided by the former, every ratio came out 18.7 times too small."""
+    result = robust.run(data_file("posegraphs/MIT/MIT.g2o"), cfg, robust.OutlierKind.RANDOM, 10, 0, with_baselines=False)
     assert result["optimum_error"] < 20.61
+    assert float(result["optimum_attempts"]["odometry"]) > 385.0
+    assert result["clean_run_error_ratio"] >= 1.0 - 1e-9
