@@ -171,6 +171,13 @@ class GraphCore:
         """12x12 joint marginal covariance of two poses, blocks in the order (a, b), from iSAM2's Bayes tree."""
         return np.asarray(self._isam.jointMarginalCovariance([key_a, key_b]).fullMatrix())
 
+    def joint_marginal_covariances(self, pairs: list[tuple[int, int]]) -> list[np.ndarray]:
+        """:meth:`joint_marginal_covariance` of several pairs from one query over all their keys: a query's cost
+        is the Bayes tree's paths between the keys, which the loops of one burst share (at 6,000 poses, 34.3 ms
+        for two keys and 34.9 ms for six)."""
+        jm = self._isam.jointMarginalCovariance(sorted({k for pair in pairs for k in pair}))
+        return [np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]]) for a, b in pairs]
+
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """iSAM2's factors: exactly the active records (removed slots are null, which GTSAM skips).
 

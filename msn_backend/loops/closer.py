@@ -121,6 +121,35 @@ class EstimateView(Protocol):
     def has_key(self, key: int) -> bool: ...
     def pose(self, key: int) -> gtsam.Pose3: ...
     def joint_marginal_covariance(self, key_a: int, key_b: int) -> np.ndarray: ...
+    def joint_marginal_covariances(self, pairs: list[tuple[int, int]]) -> list[np.ndarray]: ...
+
+
+JOINT_BATCH = 8
+"""Loops whose joint marginals one Bayes-tree query computes at most (see :class:`_Joints`)."""
+
+
+class _Joints:
+    """The gate's joint marginals during one :meth:`LoopCloser.decide`: the graph does not change meanwhile, so a
+    loop that needs one also asks for those of the next loops to be gated (a place recognizer sends its loops in
+    bursts, and one query over their keys costs about what one pair does). What a query cannot solve, each pair
+    then asks alone, so one ill-conditioned pair fails only itself."""
+
+    def __init__(self, view: EstimateView, pairs: list[tuple[int, int]]):
+        self.view, self.pairs = view, pairs
+        self.cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def __call__(self, key_new: int, key_old: int) -> np.ndarray:
+        pair = (key_new, key_old)
+        if pair not in self.cache:
+            i = self.pairs.index(pair) if pair in self.pairs else len(self.pairs)
+            batch = [pair] + [p for p in self.pairs[i + 1 :] if p not in self.cache and p != pair][: JOINT_BATCH - 1]
+            try:
+                self.cache.update(zip(batch, self.view.joint_marginal_covariances(batch), strict=True))
+            except RuntimeError:
+                if len(batch) == 1:
+                    raise
+                return self.view.joint_marginal_covariance(key_new, key_old)
+        return self.cache[pair]
 
 
 @dataclass
@@ -152,6 +181,10 @@ class LoopCloser:
         self._latest: dict[str, int] = {}  # newest keyframe id per robot
         self._arrival: dict[tuple[str, int], int] = {}  # (robot, id) -> order in which keyframes arrived
         self._chain: dict[tuple[str, int], tuple[int, gtsam.Pose3, np.ndarray]] = {}  # see _extend_chain
+        # Robots whose odometry so far is one chain, each edge from the newest keyframe on to a higher id: along
+        # it, _chain's prefix sums are every segment PCM asks for (see _segment).
+        self._tip: dict[str, int] = {}
+        self._branched: set[str] = set()
         self._pcm_threshold = gates.chi2_threshold(cfg.pcm_p)
         self._gate_threshold = gates.chi2_threshold(cfg.mahalanobis_p)
         self._chain_d2: list[float] = []  # sorted: every gated loop's d2 with the odometry chain's uncertainty
@@ -221,6 +254,9 @@ class LoopCloser:
             cov = np.asarray(cov, dtype=float).reshape(6, 6)
             self._odometry[(robot, from_id)] = _Step(to_id, T, cov)
             self._extend_chain(robot, from_id, to_id, T, cov)
+            if self._tip.get(robot, from_id) != from_id:
+                self._branched.add(robot)
+            self._tip[robot] = to_id
 
     def _extend_chain(self, robot: str, from_id: int, to_id: int, T: gtsam.Pose3, cov: np.ndarray) -> None:
         """Prefix sums of the odometry chain's covariance, for :meth:`_chain_covariance`.
@@ -306,10 +342,11 @@ class LoopCloser:
         ready_ids = {lp.loop_id for lp in ready}
         self._waiting = [lp for lp in self._waiting if lp.loop_id not in ready_ids]
         ready += self._regated()
+        joints = _Joints(view, [(lp.oriented.key_new, lp.oriented.key_old) for lp in ready])
         fresh: list[Loop] = []
         for lp in ready:
             o = lp.oriented
-            if self.cfg.mahalanobis and same_frame(o.robot_new, o.robot_old) and self._gate_or_refuse(view, lp):
+            if self.cfg.mahalanobis and same_frame(o.robot_new, o.robot_old) and self._gate_or_refuse(view, lp, joints):
                 decided.append(lp)
                 continue
             if not self.cfg.pcm:
@@ -344,17 +381,17 @@ class LoopCloser:
             lp.decide(LoopStatus.PENDING, LoopLayer.NONE, f"gated again at noise scale {scale:.3g}")
         return again
 
-    def _gate_or_refuse(self, view: EstimateView, lp: Loop) -> bool:
+    def _gate_or_refuse(self, view: EstimateView, lp: Loop, joints: _Joints) -> bool:
         """:meth:`_gate`, with a failure of its arithmetic (an estimate or covariance nobody foresaw) refusing that
         loop rather than the commit it is decided in."""
         try:
-            return self._gate(view, lp)
+            return self._gate(view, lp, joints)
         except Exception as exc:  # noqa: BLE001 - one loop's failure, not the graph node's
             log.exception("the Mahalanobis gate failed on loop %d", lp.loop_id)
             lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, f"the gate failed: {type(exc).__name__}: {exc}")
             return True
 
-    def _gate(self, view: EstimateView, lp: Loop) -> bool:
+    def _gate(self, view: EstimateView, lp: Loop, joints: _Joints) -> bool:
         """The Mahalanobis gate; True when it decided the loop (accepted or rejected), False to pass it on.
 
         A loop the estimate already agrees with within the loop's own covariance needs no more: adding the
@@ -394,7 +431,7 @@ class LoopCloser:
                 lp.numbers["joint_skipped_span"] = float(span)
                 return False
         try:
-            joint = view.joint_marginal_covariance(o.key_new, o.key_old)
+            joint = joints(o.key_new, o.key_old)
         except RuntimeError as exc:  # an ill-conditioned marginal: leave the loop to PCM and the consistency check
             lp.numbers["mahalanobis_failed"] = 1.0
             log.debug("joint marginal failed for loop %d: %s", lp.loop_id, str(exc).strip().splitlines()[:1])
@@ -486,15 +523,23 @@ class LoopCloser:
     def _segment(self, view: EstimateView, robot: str, key_i: int, id_i: int, key_j: int, id_j: int):
         """T_{i j} along ``robot``'s trajectory (from the estimate) and its odometry-compounded covariance."""
         lo, hi = min(id_i, id_j), max(id_i, id_j)
-        cov = np.zeros((6, 6))
-        T = gtsam.Pose3()
-        cur = lo
-        while cur < hi:
-            step = self._odometry.get((robot, cur))
-            if step is None or step.to_id > hi:
-                return None
-            T, cov = gates.compound(T, cov, step.T, step.cov)
-            cur = step.to_id
+        a, b = self._chain.get((robot, lo)), self._chain.get((robot, hi))
+        if robot not in self._branched and a is not None and b is not None and a[0] == b[0]:
+            # One chain: the steps between two of its keyframes are the difference of two prefix sums (two lookups;
+            # the walk below composes up to twice PCM's window of steps for each pair of loops it compares).
+            (_, T_0lo, W_0lo), (_, T_0hi, W_0hi) = a, b
+            A = T_0hi.inverse().AdjointMap()
+            T, cov = T_0lo.between(T_0hi), A @ (W_0hi - W_0lo) @ A.T
+        else:
+            cov = np.zeros((6, 6))
+            T = gtsam.Pose3()
+            cur = lo
+            while cur < hi:
+                step = self._odometry.get((robot, cur))
+                if step is None or step.to_id > hi:
+                    return None
+                T, cov = gates.compound(T, cov, step.T, step.cov)
+                cur = step.to_id
         T_ij = view.pose(key_i).between(view.pose(key_j))
         if id_i > id_j:  # the chain ran j -> i: its covariance is that of T_{j i}
             cov = gates.inverse_covariance(T, cov)

@@ -278,3 +278,16 @@ def test_damping_leaves_with_the_next_reseed_once_the_graph_is_determined(cfg):
     assert not core.damping and not result.recoveries
     assert not any(r.kind is FactorKind.DAMPING for r in core.records)
     assert core.measured_error() == pytest.approx(core.error())
+
+
+def test_joint_marginals_of_several_pairs_from_one_query_equal_each_pair_alone(cfg):
+    """The gate asks one Bayes-tree query for a burst of loops; each pair's 12x12 block, in its own (newer, older)
+    order, must be what asking for that pair alone gives."""
+    recs, values = chain_records(60)
+    loop = gtsam.Pose3(gtsam.Rot3.Yaw(0.2), np.array([0.5, 0.1, 0.0]))
+    recs += [between_record(100 + i, FactorKind.LOOP, 40 + i, 5 + i, msg_from_pose3(loop), COV) for i in range(3)]
+    core = GraphCore(cfg.graph)
+    core.update(recs, values)
+    pairs = [(59, 20), (58, 3), (12, 57), (30, 31)]
+    for pair, joint in zip(pairs, core.joint_marginal_covariances(pairs), strict=True):
+        np.testing.assert_allclose(joint, core.joint_marginal_covariance(*pair), rtol=1e-7, atol=1e-12)

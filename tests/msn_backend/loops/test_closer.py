@@ -211,3 +211,31 @@ def test_unusable_descriptors_are_rejected_before_anything_is_kept(cfg):
     backend.submit(robot.keyframe(3, gtsam.Pose3()))  # valid input after the bad one is still taken
     assert sorted(i for _, i in backend.keyframes) == [0, 3]
     assert backend.stats.rejected == 2 and backend.loops.index.size == 1
+
+
+def test_a_burst_of_loops_shares_one_joint_marginal_query_and_a_failing_one_fails_alone():
+    from msn_backend.loops.closer import _Joints
+
+    class View:
+        def __init__(self, fail_batches: bool):
+            self.fail, self.queries = fail_batches, []
+
+        def joint_marginal_covariances(self, pairs):
+            self.queries.append(list(pairs))
+            if self.fail and len(pairs) > 1:
+                raise RuntimeError("Indeterminant linear system")
+            return [np.eye(12) * a for a, _ in pairs]
+
+        def joint_marginal_covariance(self, a, b):
+            self.queries.append([(a, b)])
+            return np.eye(12) * a
+
+    pairs = [(10, 1), (11, 2), (12, 3)]
+    view = View(fail_batches=False)
+    joints = _Joints(view, pairs)
+    assert [joints(*p)[0, 0] for p in pairs] == [10, 11, 12]
+    assert view.queries == [pairs]  # the first loop asked for all three
+    view = View(fail_batches=True)
+    joints = _Joints(view, pairs)
+    assert joints(11, 2)[0, 0] == 11  # the batch (11, 2), (12, 3) failed: the pair alone answers
+    assert view.queries == [[(11, 2), (12, 3)], [(11, 2)]]

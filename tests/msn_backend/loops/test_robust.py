@@ -250,6 +250,20 @@ def test_the_odometry_chain_bounds_the_relative_covariance(cfg):
         np.testing.assert_allclose(closer._chain_covariance(o), expected, rtol=1e-9, atol=1e-12)
     assert closer._chain_covariance(Oriented("r", 5, 5, "q", 2, 2, gtsam.Pose3(), np.eye(6))) is None
 
+    class Poses:  # PCM's segments read the estimate's relative pose; any poses will do here
+        def pose(self, key):
+            return gtsam.Pose3.Expmap(np.full(6, 0.01 * key))
+
+    for i, j in [(25, 5), (5, 25), (30, 0), (12, 11)]:  # PCM's segments from the same prefix sums: as walked
+        fast = closer._segment(Poses(), "r", i, i, j, j)
+        closer._branched.add("r")  # an odometry that is not one chain: the walk
+        walked = closer._segment(Poses(), "r", i, i, j, j)
+        closer._branched.discard("r")
+        assert fast[0].equals(walked[0], 1e-12)
+        np.testing.assert_allclose(fast[1], walked[1], rtol=1e-9, atol=1e-12)
+    closer.note_odometry("r", 10, 31, steps[0], covs[0])  # a second edge out of keyframe 10
+    assert "r" in closer._branched
+
 
 def test_a_graph_whose_covariances_are_all_too_confident_keeps_every_loop_and_ends_at_its_optimum(cfg, tmp_path):
     """smallGrid3D with every covariance divided by 50 (the sphere_bignoise_vertex3 case in small): the optimum
@@ -288,7 +302,9 @@ def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
 def test_the_benchmark_divides_by_the_best_known_optimum_of_the_clean_graph(cfg):
     """MIT: LM from its odometry ends at 385.12 and chordal throws, while its optimum is 20.60 (the backend's own
     run of the clean graph finds it); divided by the former, every ratio came out 18.7 times too small."""
-    result = robust.run(data_file("posegraphs/MIT/MIT.g2o"), cfg, robust.OutlierKind.RANDOM, 10, 0, with_baselines=False)
+    result = robust.run(
+        data_file("posegraphs/MIT/MIT.g2o"), cfg, robust.OutlierKind.RANDOM, 10, 0, with_baselines=False
+    )
     assert result["optimum_error"] < 20.61
     assert float(result["optimum_attempts"]["odometry"]) > 385.0
     assert result["clean_run_error_ratio"] >= 1.0 - 1e-9
