@@ -132,22 +132,24 @@ class _Joints:
     """The gate's joint marginals during one :meth:`LoopCloser.decide`: the graph does not change meanwhile, so a
     loop that needs one also asks for those of the next loops to be gated (a place recognizer sends its loops in
     bursts, and one query over their keys costs about what one pair does). What a query cannot solve, each pair
-    then asks alone, so one ill-conditioned pair fails only itself."""
+    then asks alone, and so does every pair after it in the same call: one ill-conditioned pair fails only itself,
+    and costs one failed query, not one for every batch it would join."""
 
     def __init__(self, view: EstimateView, pairs: list[tuple[int, int]]):
-        self.view, self.pairs = view, pairs
+        self.view, self.pairs, self.batch = view, pairs, JOINT_BATCH
         self.cache: dict[tuple[int, int], np.ndarray] = {}
 
     def __call__(self, key_new: int, key_old: int) -> np.ndarray:
         pair = (key_new, key_old)
         if pair not in self.cache:
             i = self.pairs.index(pair) if pair in self.pairs else len(self.pairs)
-            batch = [pair] + [p for p in self.pairs[i + 1 :] if p not in self.cache and p != pair][: JOINT_BATCH - 1]
+            batch = [pair] + [p for p in self.pairs[i + 1 :] if p not in self.cache and p != pair][: self.batch - 1]
+            if len(batch) == 1:
+                return self.view.joint_marginal_covariance(key_new, key_old)
             try:
                 self.cache.update(zip(batch, self.view.joint_marginal_covariances(batch), strict=True))
             except RuntimeError:
-                if len(batch) == 1:
-                    raise
+                self.batch = 1
                 return self.view.joint_marginal_covariance(key_new, key_old)
         return self.cache[pair]
 

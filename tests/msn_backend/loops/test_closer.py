@@ -238,4 +238,5 @@ def test_a_burst_of_loops_shares_one_joint_marginal_query_and_a_failing_one_fail
     view = View(fail_batches=True)
     joints = _Joints(view, pairs)
     assert joints(11, 2)[0, 0] == 11  # the batch (11, 2), (12, 3) failed: the pair alone answers
-    assert view.queries == [[(11, 2), (12, 3)], [(11, 2)]]
+    assert joints(12, 3)[0, 0] == 12  # and the pairs after it ask alone too
+    assert view.queries == [[(11, 2), (12, 3)], [(11, 2)], [(12, 3)]]
