@@ -505,8 +505,11 @@ class GraphCore:
                 self._key_buf = grown
             self._key_buf[n : n + added.size] = added
             self._nkeys = n + added.size
-        else:
-            self._key_buf = np.union1d(self._keys, added)
+        else:  # robots interleave: merge into the sorted keys (a copy, not union1d's sort of all of them)
+            keys = self._keys
+            at = np.searchsorted(keys, added)
+            new = (at >= n) | (keys[np.minimum(at, n - 1)] != added)
+            self._key_buf = np.insert(keys, at[new], added[new])
             self._nkeys = self._key_buf.size
 
     def changes(self) -> Changes:

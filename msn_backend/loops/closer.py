@@ -126,6 +126,11 @@ class EstimateView(Protocol):
 
 JOINT_BATCH = 8
 """Loops whose joint marginals one Bayes-tree query computes at most (see :class:`_Joints`)."""
+JOINT_NEAR = 20
+"""Only loops whose ends are this close (in keys: the same robots, ids this far apart) share a query: the keys of
+far-apart loops span much of the Bayes tree, and one query over them costs nearly what their separate ones do.
+Measured under 8 robots' load (9,600 poses), the gate's joint marginals took 2.38 s asked pair by pair, 1.79 s
+shared among any loops of a call, 1.63 s shared among near ones only."""
 
 
 class _Joints:
@@ -143,7 +148,13 @@ class _Joints:
         pair = (key_new, key_old)
         if pair not in self.cache:
             i = self.pairs.index(pair) if pair in self.pairs else len(self.pairs)
-            batch = [pair] + [p for p in self.pairs[i + 1 :] if p not in self.cache and p != pair][: self.batch - 1]
+            near = [
+                p
+                for p in self.pairs[i + 1 :]
+                if p not in self.cache and p != pair
+                and abs(p[0] - key_new) <= JOINT_NEAR and abs(p[1] - key_old) <= JOINT_NEAR
+            ]  # fmt: skip
+            batch = [pair] + near[: self.batch - 1]
             if len(batch) == 1:
                 return self.view.joint_marginal_covariance(key_new, key_old)
             try:

@@ -291,3 +291,16 @@ def test_joint_marginals_of_several_pairs_from_one_query_equal_each_pair_alone(c
     pairs = [(59, 20), (58, 3), (12, 57), (30, 31)]
     for pair, joint in zip(pairs, core.joint_marginal_covariances(pairs), strict=True):
         np.testing.assert_allclose(joint, core.joint_marginal_covariance(*pair), rtol=1e-7, atol=1e-12)
+
+
+def test_keys_stay_sorted_and_unique_when_robots_interleave(cfg):
+    """iSAM2's delta is in key order, and the publisher's diff reads it by the core's sorted keys: robots whose
+    ids interleave are merged into them, not appended."""
+    core = GraphCore(cfg.graph)
+    rng = np.random.default_rng(0)
+    expected = np.zeros(0, dtype=np.uint64)
+    for _ in range(200):
+        new = {int(k) for k in rng.integers(0, 2**60, rng.integers(1, 5))} - set(expected.tolist())
+        core._add_keys(dict.fromkeys(new, gtsam.Pose3()))
+        expected = np.union1d(expected, np.array(sorted(new), dtype=np.uint64))
+        assert np.array_equal(core._keys, expected)
