@@ -22,21 +22,17 @@ import gtsam
 import numpy as np
 
 from factors.builders import (
-    anchor_record,
     array_from_pose3,
     between_record,
     msg_from_pose3,
     pose3_from_msg,
     pose_rows,
-    prior_record,
-    record_from_prior,
-    record_from_relative,
 )
-from factors.covariance import isotropic
-from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme, KeySchemeError
+from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme
 from factors.records import FactorKind, FactorRecord, Origin
 from msn_backend import schema
 from msn_backend.config import Config, Initialization
+from msn_backend.errors import InputRejected
 from msn_backend.graph.core import Changes, GraphCore, GraphCoreError, UpdateResult
 from msn_backend.graph.latency import LatencySketch
 from msn_backend.graph.refine import (
@@ -49,8 +45,8 @@ from msn_backend.graph.refine import (
 )
 from msn_backend.loops import consistency
 from msn_backend.loops.closer import Loop, LoopCloser, LoopLayer, LoopStatus
-from msn_backend.loops.verify import FeatureSet
 from msn_backend.node import outputs
+from msn_backend.node.assembler import Assembler, KeyframeMissing, KeyframeState, Plan
 from msn_backend.node.intake import Seen, SeqLedger
 from msn_backend.node.refinement import RefinementSchedule
 from msn_backend.schema import (
@@ -73,7 +69,6 @@ from msn_backend.storage.journal import (
 )
 from msn_backend.storage.recorder import SessionRecorder
 from msn_backend.storage.session import KeyframeInfo, LoopAudit, SessionDir, Snapshot
-from msn_backend.submaps.allocation import AllocationReason, Allocator
 
 log = logging.getLogger(__name__)
 
@@ -83,42 +78,9 @@ UNKNOWN_KEYFRAME_WAIT_S = 30.0
 front-end) before it is refused for good."""
 
 
-class InputRejected(ValueError):
-    """A message that is valid on the wire but not acceptable to the graph (unknown id, conflict, ...).
-
-    ``final``: refused for good (journaled, covered by the ack, a re-send is a duplicate). A refusal that later
-    input can lift (a reference to a keyframe that has not arrived yet, a full disk) is not final: the message
-    stays unacknowledged and its front-end sends it again.
-    """
-
-    def __init__(self, msg: object, field: str, reason: str, *, final: bool = True):
-        self.field = field
-        self.reason = reason
-        self.final = final
-        name = type(msg).__name__
-        where = f"{getattr(msg, 'source', '?')}#{getattr(msg, 'seq', '?')}"
-        super().__init__(f"{name} {where}: {field}: {reason}")
-
-
 class SubmitStatus(enum.Enum):
     ACCEPTED = "accepted"
     DUPLICATE = "duplicate"
-
-
-@dataclass
-class KeyframeState:
-    robot: str
-    id: int
-    key: int
-    stamp_ns: int
-    T_world_cam: schema.Pose
-    descriptor: np.ndarray | None = None
-    """Only between validation and the loop closer (see Backend._propose_loops)."""
-    features: FeatureSet | None = None
-    submap: tuple[int, AllocationReason] | None = None
-    """The submap this keyframe opens (its anchor), decided when it is validated."""
-    intrinsics: schema.Intrinsics | None = None
-    """Only until the submap allocator has seen it (keyframes with images)."""
 
 
 @dataclass
@@ -179,10 +141,12 @@ class Backend:
         self.core = GraphCore(cfg.graph)
         # Only a session that runs consistency checks can hold loops for them.
         self.loops = LoopCloser(cfg.loops, hold_groups=cfg.loops.consistency and cfg.refinement.enabled)
-        self.keys = KeyScheme()
-        self.keyframes: dict[tuple[str, int], KeyframeState] = {}
-        self.last_keyframe: dict[str, KeyframeState] = {}
-        """Each robot's newest keyframe (in arrival order): where a restarted front-end carries on from."""
+        self.assembler = Assembler(
+            cfg.graph,
+            cfg.submaps,
+            trust_frontend_loops=cfg.loops.trust_frontend_loops,
+            check_descriptor=self.loops.index.check,
+        )
         self.final_attempts: dict[str, str] = {}
         """Each start of the final refinement: its error, or why it failed (see ``refine_graph``)."""
         self.seqs = SeqLedger()
@@ -191,25 +155,13 @@ class Backend:
         self.on_event: Callable[[Event], None] | None = None
         self.latency = LatencySketch()
         """Update latencies (percentiles in fixed memory)."""
-        self._next_record_id = 0
         self._error_cache: tuple[int, float, float] = (-1, 0.0, -math.inf)
         """(graph version, measured error, when) of the last error :meth:`summary` computed."""
         self.sources: dict[str, str] = {}
         """Every source seen, with the robot it speaks for (where its acks go)."""
-        self.owners: dict[str, str] = {}
-        """Robot -> the source that sent its first keyframe: only it may send the robot's keyframes and odometry."""
-        self._refused_keyframes: dict[tuple[str, int], str] = {}  # (robot, id) -> why (what refers to it is refused)
         self._waiting_for_keyframe: dict[tuple[str, int], float] = {}  # (source, seq) -> first refused (monotonic)
         self.duplicate_sources: set[str] = set()
         """Sources that re-sent something already acknowledged since the service last looked (it acks them again)."""
-        self._waiting: list[FactorRecord] = []  # records with no endpoint in the graph yet
-        self._robots_with_prior: set[str] = set()
-        self._weak_priors: dict[str, int] = {}  # robot -> record id of its weak gauge prior
-        self._joined: set[str] = set()  # robots tied to the first robot's map (their weak prior is gone)
-        self._robot_links: set[tuple[str, str]] = set()
-        self._allocators: dict[str, Allocator] = {}  # per robot, for keyframes with images (neural submaps)
-        self.submap_anchors: dict[tuple[str, int], int] = {}
-        """(robot, submap id) -> its anchor keyframe id."""
         self._replaying = False
         self._replay_quarantine: set[int] = set()  # record ids the journaled commit being replayed left out
         self._flush_loops = False
@@ -229,6 +181,26 @@ class Backend:
         """Messages accepted since the last commit..."""
         self.uncommitted_keyframes = 0
         """...and how many of them were keyframes (the rest only relate poses the graph has)."""
+
+    @property
+    def keys(self) -> KeyScheme:
+        return self.assembler.keys
+
+    @property
+    def keyframes(self) -> dict[tuple[str, int], KeyframeState]:
+        return self.assembler.keyframes
+
+    @property
+    def last_keyframe(self) -> dict[str, KeyframeState]:
+        return self.assembler.last_keyframe
+
+    @property
+    def owners(self) -> dict[str, str]:
+        return self.assembler.owners
+
+    @property
+    def submap_anchors(self) -> dict[tuple[str, int], int]:
+        return self.assembler.submap_anchors
 
     @property
     def session(self) -> SessionDir | None:
@@ -396,7 +368,7 @@ class Backend:
 
         Raises :class:`InputRejected` when the message cannot be used: nothing of it is kept, and a final
         refusal is journaled so that the ack covers its seq. Everything that can refuse runs before the journal
-        append (:meth:`_records_for` changes no state); what runs after it cannot refuse, so a replay of the
+        append (the assembler's plan changes no state); what runs after it cannot refuse, so a replay of the
         journal accepts exactly what was accepted live. While the journal cannot be written (a full disk), new
         input is refused without being kept or acknowledged: its front-end sends it again.
         """
@@ -422,9 +394,9 @@ class Backend:
             raise exc
         try:
             try:
-                records, keyframe = self._records_for(msg)
-            except KeySchemeError as exc:  # an id or a robot the key scheme cannot hold (e.g. nanosecond ids)
-                raise InputRejected(msg, "id", str(exc)) from exc
+                plan = self.assembler.plan(msg)
+            except KeyframeMissing as exc:
+                raise self._missing(msg, exc) from None
             except (InputRejected, SchemaError):
                 raise
             except Exception as exc:  # a bug or an input nobody foresaw: this message is refused, not the service
@@ -435,36 +407,21 @@ class Backend:
             raise
         if self.recorder.recording and not self._replaying:
             self.recorder.append(MessageEntry(type(msg).__name__, raw))
-        self._accept(msg, digest, records, keyframe)
+        self._accept(digest, plan)
         return SubmitStatus.ACCEPTED
 
-    def _accept(
-        self, msg: schema.InboundMessage, digest: int, records: list[FactorRecord], keyframe: KeyframeState | None
-    ) -> None:
+    def _accept(self, digest: int, plan: Plan) -> None:
         """The state a journaled message changes. Nothing here may refuse it (see :meth:`submit`)."""
+        msg, keyframe = plan.msg, plan.keyframe
         if self._waiting_for_keyframe:
             self._waiting_for_keyframe.pop((msg.source, msg.seq), None)
         self.seqs.record(msg.source, msg.seq, digest)
         self.sources.setdefault(msg.source, msg.robot)
-        if keyframe is not None:
-            self.keys.label(keyframe.robot)  # a new robot's label, now that its first keyframe is in
-            self.owners.setdefault(keyframe.robot, msg.source)
-            self.keyframes[(keyframe.robot, keyframe.id)] = keyframe
-            self.last_keyframe[keyframe.robot] = keyframe
-            self._allocate(keyframe)
-            if records and records[0].kind is FactorKind.PRIOR:  # the gauge prior of a robot's first keyframe
-                if self._robots_with_prior:
-                    self._weak_priors[keyframe.robot] = records[0].id
-                else:
-                    self._joined.add(keyframe.robot)
-                self._robots_with_prior.add(keyframe.robot)
-        for r in records:
-            self._waiting.append(r)
-            if r.kind is FactorKind.ODOMETRY and isinstance(msg, RelativePose) and r.keys[0] != r.keys[1]:
-                (ra, ia), (rb, ib) = schema.endpoints(msg)
-                if ra == rb:
-                    self.loops.note_odometry(ra, ia, ib, pose3_from_msg(msg.T_from_to), np.asarray(msg.covariance))
-        self._next_record_id += len(records)
+        self.assembler.apply(plan)
+        if isinstance(msg, RelativePose) and any(r.kind is FactorKind.ODOMETRY for r in plan.records):
+            (ra, ia), (rb, ib) = schema.endpoints(msg)
+            if ra == rb and ia != ib:
+                self.loops.note_odometry(ra, ia, ib, pose3_from_msg(msg.T_from_to), np.asarray(msg.covariance))
         try:
             self._propose_loops(msg, keyframe)
         except Exception as exc:  # noqa: BLE001 - the message stays; only its loop evidence is lost
@@ -497,7 +454,7 @@ class Backend:
 
     def _apply_refusal(self, entry: RefusalEntry) -> None:
         if entry.keyframe_id >= 0:
-            self._refused_keyframes.setdefault((entry.robot, entry.keyframe_id), f"{entry.source}#{entry.seq}")
+            self.assembler.refuse_keyframe(entry.robot, entry.keyframe_id, f"{entry.source}#{entry.seq}")
         self.seqs.record(entry.source, entry.seq, entry.digest)
         self.sources.setdefault(entry.source, entry.robot)
 
@@ -547,9 +504,8 @@ class Backend:
         decided = decide(self.core, self._same_frame)
         accepted = [lp for lp in decided if lp.status is LoopStatus.ACCEPTED]
         for lp in accepted:
-            lp.record_id = self._next_record_id
-            self._next_record_id += 1
-            self._waiting.append(self._loop_record(lp))
+            lp.record_id = self.assembler.take_id()
+            self.assembler.enqueue([self._loop_record(lp)])
         # Every decision is news for the consistency check: a refused loop may be true and the map bent.
         self.stats.loops_since_refinement += sum(lp.oriented is not None for lp in decided)
         self.stats.loops_since_refinement += self.loops.pooled - self._pooled_seen
@@ -585,7 +541,7 @@ class Backend:
         )  # fmt: skip
 
     def _same_frame(self, robot_a: str, robot_b: str) -> bool:
-        return robot_a == robot_b or (robot_a in self._joined and robot_b in self._joined)
+        return self.assembler.same_frame(robot_a, robot_b)
 
     def _post_check(self, accepted: list[Loop]) -> None:
         """Remove this commit's loops when, after the update, the graph still cannot agree with them.
@@ -645,179 +601,23 @@ class Backend:
                 **{k: float(v) for k, v in lp.numbers.items()},
             )
 
-    def _kf(self, msg: object, robot: str, kf_id: int, field: str) -> KeyframeState:
-        kf = self.keyframes.get((robot, kf_id))
-        if kf is not None:
-            return kf
-        refused = self._refused_keyframes.get((robot, kf_id))
-        if refused is not None:
-            raise InputRejected(msg, field, f"keyframe {robot}/{kf_id} was refused (as {refused})")
-        # It may still come: from another source, or re-sent by its own after a loss (under load a front-end's
-        # messages can arrive out of order; refused for good, an odometry edge would cut its robot's chain in
-        # two). So the message stays unacknowledged and is sent again, and is refused for good only once it has
-        # waited UNKNOWN_KEYFRAME_WAIT_S.
-        where = (getattr(msg, "source", ""), getattr(msg, "seq", -1))
+    def _missing(self, msg: schema.InboundMessage, exc: KeyframeMissing) -> InputRejected:
+        """The refusal of a message whose keyframe the graph lacks.
+
+        It may still come: from another source, or re-sent by its own after a loss (under load a front-end's
+        messages can arrive out of order; refused for good, an odometry edge would cut its robot's chain in
+        two). So the message stays unacknowledged and is sent again, and is refused for good only once it has
+        waited UNKNOWN_KEYFRAME_WAIT_S.
+        """
+        where = (msg.source, msg.seq)
         first = self._waiting_for_keyframe.setdefault(where, time.monotonic())
         final = time.monotonic() - first >= UNKNOWN_KEYFRAME_WAIT_S
         if final:
             del self._waiting_for_keyframe[where]
         wait = f" (no Keyframe within {UNKNOWN_KEYFRAME_WAIT_S:g} s)" if final else "; not acknowledged until it comes"
-        reason = f"unknown keyframe {robot}/{kf_id}{wait}"
-        raise InputRejected(msg, field, reason, final=final)
-
-    def _records_for(self, msg: schema.InboundMessage) -> tuple[list[FactorRecord], KeyframeState | None]:
-        """Records a message adds; raises InputRejected without touching the graph's state."""
-        g = self.cfg.graph
-        if isinstance(msg, Keyframe):
-            existing = self.keyframes.get((msg.robot, msg.id))
-            if existing is not None:
-                if existing.stamp_ns == msg.stamp_ns and existing.T_world_cam == msg.T_world_cam:
-                    return [], None
-                raise InputRejected(msg, "id", f"keyframe {msg.robot}/{msg.id} already exists with different content")
-            key = self.keys.peek_pose(msg.robot, msg.id)  # the robot's label is handed out once it is accepted
-            owner = self.owners.get(msg.robot)
-            if owner is not None and owner != msg.source:
-                raise InputRejected(
-                    msg, "source", f"robot {msg.robot}'s keyframes come from source {owner}, not {msg.source} "
-                    "(give this front-end a robot name of its own)",
-                )  # fmt: skip
-            kf = KeyframeState(msg.robot, msg.id, key, msg.stamp_ns, msg.T_world_cam)
-            # What loop closure will need from it, checked now: nothing may fail after the message is journaled.
-            try:
-                if msg.descriptor is not None:
-                    kf.descriptor = msg.descriptor.to_numpy()
-                    self.loops.index.check(kf.descriptor)
-            except ValueError as exc:
-                raise InputRejected(msg, "descriptor", str(exc)) from None
-            try:
-                if msg.features is not None:
-                    kf.features = FeatureSet.from_msg(msg.features, msg.intrinsics)
-            except ValueError as exc:
-                raise InputRejected(msg, "features", str(exc)) from None
-            records = []
-            if msg.robot not in self._robots_with_prior:
-                # The first keyframe of each robot fixes its gauge. A later robot's prior goes once a loop
-                # joins it to the first robot's map (_join_robots); until then it only keeps its graph solvable.
-                first = not self._robots_with_prior
-                cov = (
-                    isotropic(g.prior_sigma_rot, g.prior_sigma_trans)
-                    if first
-                    else isotropic(g.other_robot_prior_sigma, g.other_robot_prior_sigma)
-                )
-                origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
-                records.append(prior_record(self._next_record_id, key, msg.T_world_cam, cov, origin=origin))
-            records += self._anchor_records(msg, kf, self._next_record_id + len(records))
-            return records, kf
-        if isinstance(msg, RelativePose):
-            (ra, ia), (rb, ib) = schema.endpoints(msg)
-            a = self._kf(msg, ra, ia, "from_id")
-            b = self._kf(msg, rb, ib, "to_id")
-            owner = self.owners.get(ra)
-            if msg.kind is RelativeKind.ODOMETRY and owner != msg.source:
-                raise InputRejected(
-                    msg, "source", f"odometry of robot {ra} comes from source {owner}, not {msg.source} "
-                    "(other sources may send loops)",
-                )  # fmt: skip
-            if msg.kind is RelativeKind.LOOP and not self.cfg.loops.trust_frontend_loops:
-                return [], None  # the loop closer decides on it (submit -> _propose_loops)
-            rec = record_from_relative(self._next_record_id, msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
-            return [rec], None
-        if isinstance(msg, PosePrior):
-            kf = self._kf(msg, msg.robot, msg.id, "id")
-            return [record_from_prior(self._next_record_id, msg, kf.key)], None
-        if isinstance(msg, LoopCandidate):
-            self._kf(msg, msg.robot, msg.query_id, "query_id")
-            self._kf(msg, msg.match_robot or msg.robot, msg.match_id, "match_id")
-            return [], None
-        raise InputRejected(msg, "type", f"unsupported message type {type(msg).__name__}")
-
-    def _allocator(self, robot: str) -> Allocator:
-        if robot not in self._allocators:
-            c = self.cfg.submaps
-            self._allocators[robot] = Allocator(c.delta_dist, c.delta_vis, c.half_extent_m, c.far_m)
-        return self._allocators[robot]
-
-    def _anchor_records(self, msg: Keyframe, kf: KeyframeState, record_id: int) -> list[FactorRecord]:
-        """A keyframe with an image that opens a submap anchors it: the ``s`` node, tied by a tight factor.
-
-        Decided here, from the tracking poses of the robot's keyframes in arrival order, so a journal replay
-        makes the same submaps. Pose-only keyframes (a pose graph) never make submaps."""
-        if msg.rgb is None or msg.intrinsics is None:
-            return []
-        kf.intrinsics = msg.intrinsics
-        allocator = self._allocator(msg.robot)
-        reason = allocator.decide(msg.intrinsics, pose3_from_msg(msg.T_world_cam).matrix())
-        if reason is None:
-            return []
-        kf.submap = (allocator.count, reason)
-        sigma = self.cfg.submaps.anchor_sigma
-        identity = schema.Pose(t=[0.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0])
-        origin = Origin(msg.source, msg.seq, "Keyframe", msg.robot)
-        key_submap = self.keys.peek_submap(msg.robot, allocator.count)
-        return [anchor_record(record_id, kf.key, key_submap, identity, isotropic(sigma, sigma), origin=origin)]
-
-    def _allocate(self, kf: KeyframeState) -> None:
-        if kf.intrinsics is None:
-            return
-        decision = self._allocator(kf.robot).add(kf.id, kf.intrinsics, pose3_from_msg(kf.T_world_cam).matrix())
-        kf.intrinsics = None
-        assert (decision.reason is None) == (kf.submap is None)
-        if kf.submap is not None:
-            self.submap_anchors[(kf.robot, decision.submap_id)] = kf.id
+        return InputRejected(msg, exc.field, f"{exc.reason}{wait}", final=final)
 
     # -- graph updates ------------------------------------------------------------------------------------
-
-    def _initial_values(self) -> tuple[list[FactorRecord], dict[int, gtsam.Pose3]]:
-        """Records that can enter the graph now, and initial values for their new keys.
-
-        A new key is initialized by composing a between-factor measurement with an endpoint that already has
-        a value (the current estimate, or a value made earlier in this batch), so odometry chains and records
-        that arrived out of order all resolve.
-        """
-        values: dict[int, gtsam.Pose3] = {}
-        core = self.core
-
-        def known(k: int) -> bool:
-            return k in values or core.has_key(k)
-
-        def value(k: int) -> gtsam.Pose3 | None:
-            if k in values:
-                return values[k]
-            return core.pose(k) if core.has_key(k) else None
-
-        ready: list[FactorRecord] = []
-        waiting = self._waiting
-        progress = True
-        while waiting and progress:
-            progress = False
-            still: list[FactorRecord] = []
-            for r in waiting:
-                if not r.is_between:
-                    if not known(r.keys[0]):
-                        values[r.keys[0]] = pose3_from_msg(r.measurement)
-                    ready.append(r)
-                    progress = True
-                    continue
-                ka, kb = r.keys
-                if known(ka) and known(kb):
-                    ready.append(r)  # both ends known (a loop closure): no estimate needed
-                    progress = True
-                    continue
-                va, vb = value(ka), value(kb)
-                if va is None and vb is None:
-                    still.append(r)
-                    continue
-                T = pose3_from_msg(r.measurement)
-                if vb is None:
-                    values[kb] = va.compose(T)
-                else:
-                    values[ka] = vb.compose(T.inverse())
-                ready.append(r)
-                progress = True
-            waiting = still
-        self._waiting = waiting
-        ready.sort(key=lambda r: r.id)
-        return ready, values
 
     def commit(self, housekeeping: bool = True) -> UpdateResult | None:
         """One iSAM2 update with everything submitted since the last commit.
@@ -834,7 +634,7 @@ class Backend:
             self._ack_points.append((self.recorder.appended, dict(self.seqs.contiguous)))
         had_loops = self.loops.pending > 0
         accepted = self._decide_loops(flush=self._flush_loops) if had_loops else []
-        ready, values = self._initial_values()
+        ready, values = self.assembler.ready(self.core.has_key, self.core.pose)
         result = None
         quarantined: list[int] = []
         if ready:
@@ -938,36 +738,16 @@ class Backend:
             )
 
     def _join_robots(self, ready: list[FactorRecord]) -> tuple[list[FactorRecord], list[int]]:
-        """Drop the weak gauge prior of every robot that inter-robot factors now tie to the first robot's map.
-
-        The weak prior only keeps a lone robot's graph solvable; once a loop places it in the shared map, the
-        prior would just pull it towards its own arbitrary start.
-        """
-        for r in ready:
-            if r.is_between:
-                ra, rb = self.keys.decode(r.keys[0])[1], self.keys.decode(r.keys[1])[1]
-                if ra != rb:
-                    self._robot_links.add((ra, rb))
-        if not self._robot_links or not self._joined:
-            return ready, []
-        component = set(self._joined)
-        grew = True
-        while grew:
-            grew = False
-            for a, b in self._robot_links:
-                if (a in component) != (b in component):
-                    component |= {a, b}
-                    grew = True
-        drop = [self._weak_priors.pop(robot) for robot in component - self._joined if robot in self._weak_priors]
-        for robot in sorted(component - self._joined):
+        """``ready`` without the weak gauge priors of robots it joins to the map, and those priors' record ids
+        (see :meth:`Assembler.join`); each join is an event."""
+        ready, drop, joined = self.assembler.join(ready)
+        for robot in joined:
             self.emit(
                 EventKind.ROBOT_JOINED,
                 f"robot {robot} joined the shared map; its weak gauge prior is removed",
                 robot=robot,
             )
-        self._joined = component
-        dropped = set(drop)
-        return [r for r in ready if r.id not in dropped], drop
+        return ready, drop
 
     def housekeeping_due(self) -> bool:
         """Whether :meth:`housekeeping` has anything to do now (a snapshot to consider, the worker to check)."""
@@ -1248,8 +1028,7 @@ class Backend:
         for lp in reinstated:
             v = next(d2)
             lp.numbers["check_d2"] = v
-            lp.record_id = self._next_record_id
-            self._next_record_id += 1
+            lp.record_id = self.assembler.take_id()
             added.append(self._loop_record(lp))
             verb = "reinstated" if lp.status is LoopStatus.REJECTED else "confirmed"
             self.stats.reinstatements += verb == "reinstated"
@@ -1264,7 +1043,7 @@ class Backend:
             self._emit_recoveries(self.core.reseed(values, remove=remove + weak_priors, add=added))
         else:
             assert not remove, "a retraction always re-seeds"
-            self._waiting.extend(added)  # both ends are in the graph: they enter with the next update
+            self.assembler.enqueue(added)  # both ends are in the graph: they enter with the next update
             self._verdict_waiting = bool(added) and not self._replaying
         self._report_loops([lp for lp, a in zip(retracted, was_in, strict=True) if a], retracted=True)
         self._report_loops([lp for lp, a in zip(retracted, was_in, strict=True) if not a] + reinstated)
@@ -1403,7 +1182,7 @@ class Backend:
             "messages": self.stats.messages,
             "duplicates": self.stats.duplicates,
             "rejected": self.stats.rejected,
-            "waiting_records": len(self._waiting),
+            "waiting_records": len(self.assembler.waiting),
             "recoveries": self.core.recoveries,
             "quarantined": self.stats.quarantined,
             "reorders": self.core.reorders,
