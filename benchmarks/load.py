@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -138,6 +139,7 @@ def frontend(endpoint: str, robot: str, rate: float, duration_s: float, seed: in
             "ack_p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
             "ack_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
             "ack_max_ms": float(lat.max()) if lat.size else float("nan"),
+            "cpu_s": time.process_time(),
         }
 
 
@@ -160,6 +162,25 @@ def journal_census(path: Path) -> tuple[dict[str, set[int]], int]:
         duplicated += key[1] in have
         have.add(key[1])
     return seqs, duplicated
+
+
+def _cpu_s(pid: int) -> tuple[float, float]:
+    """CPU seconds (user + system) of a process (all its threads) and of every process under it (serve's
+    refinement worker and mapping node), as /proc has them now."""
+    tick = os.sysconf("SC_CLK_TCK")
+    own = under = 0.0
+    todo = [(pid, True)]
+    while todo:
+        p, top = todo.pop()
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            t = (int(fields[11]) + int(fields[12])) / tick
+            own, under = (own + t, under) if top else (own, under + t)
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [(int(c), False) for c in (task / "children").read_text().split()]
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+    return own, under
 
 
 def _resumes(run_dir: Path) -> dict:
@@ -215,6 +236,7 @@ def run(
                 for k in range(frontends)
             ]
             t0 = time.monotonic()
+            cpu_start = _cpu_s(backend.proc.pid)
             mid = run_dir.parent / "mid"
             while time.monotonic() - t0 < duration_s / 2:
                 time.sleep(0.2)
@@ -229,6 +251,7 @@ def run(
                 lines = out.strip().splitlines()
                 reports.append(json.loads(lines[-1]) if p.returncode == 0 and lines else {"failed": p.returncode})
             alive = backend.proc.poll() is None
+            wall_s, cpu_end = time.monotonic() - t0, _cpu_s(backend.proc.pid)
             stop.set()
             sampler.join()
             rss_end = _rss_mb(backend.proc.pid)
@@ -265,6 +288,13 @@ def run(
             "ack_max_ms": max((r["ack_max_ms"] for r in ok), default=float("nan")),
             "max_backlog": max((r["max_backlog"] for r in ok), default=0),
             "drain_s": max((r["drain_s"] for r in ok), default=float("nan")),
+            # Where the machine's time went while the front-ends ran: serve (with its worker processes) and the
+            # front-ends share the cores, so a backend that does not keep up may be short of CPU, not slow.
+            "cores": os.cpu_count(),
+            "wall_s": wall_s,
+            "cpu_s_serve": cpu_end[0] - cpu_start[0],
+            "cpu_s_serve_workers": cpu_end[1] - cpu_start[1],
+            "cpu_s_frontends": sum(r["cpu_s"] for r in ok),
             "rss_mb_start": rss[0],
             "rss_mb_peak": float(np.nanmax(rss)),
             "rss_mb_end": rss_end,

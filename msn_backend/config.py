@@ -120,6 +120,11 @@ class RefinementConfig:
         1e-4, "Apply a background refinement only if it lowers the error this much (relative); the final one if lower."
     )
     on_shutdown: bool = doc(True, "Run a final refinement when the session closes.")
+    worker_nice: int = doc(
+        10,
+        "Niceness the worker process adds to its own (Unix nice, 0-19): on a busy machine its batch work yields the"
+        " CPU to the graph node's intake, updates and acks; on an idle one it runs at full speed.",
+    )
 
 
 @dataclass

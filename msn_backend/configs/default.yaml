@@ -61,6 +61,8 @@ refinement:
   min_improvement: 0.0001
   # Run a final refinement when the session closes.
   on_shutdown: true
+  # Niceness the worker process adds to its own (Unix nice, 0-19): on a busy machine its batch work yields the CPU to the graph node's intake, updates and acks; on an idle one it runs at full speed.
+  worker_nice: 10
 # Journal, snapshots and session directory.
 storage:
   # When the journal is fsynced: always, commit or never.

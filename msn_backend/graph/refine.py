@@ -10,6 +10,7 @@ from __future__ import annotations
 import heapq
 import logging
 import multiprocessing as mp
+import os
 import queue
 import signal
 import time
@@ -432,13 +433,15 @@ def _die_with_parent() -> None:
         pass
 
 
-def _serve(requests: mp.Queue, replies: mp.Queue) -> None:
+def _serve(requests: mp.Queue, replies: mp.Queue, nice: int = 0) -> None:
     # The graph node owns this process: a Ctrl-C or SIGTERM for the process group is the parent's to handle
     # (it finishes with a final refinement here). A parent killed outright (SIGKILL) cannot say so, and the
     # queue's pipe stays open (this process holds its write end too), so the loop watches the parent itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _die_with_parent()
+    if nice > 0:
+        os.nice(nice)
     parent = mp.parent_process()
     replies.put(_READY)
     while True:
@@ -486,7 +489,8 @@ class RefinementWorker:
         ctx = mp.get_context("spawn")  # never fork a process that runs Zenoh or GTSAM threads
         self._requests: mp.Queue = ctx.Queue()
         self._replies: mp.Queue = ctx.Queue()
-        self._proc = ctx.Process(target=_serve, args=(self._requests, self._replies), daemon=True, name="msn-refine")
+        args = (self._requests, self._replies, cfg.worker_nice)
+        self._proc = ctx.Process(target=_serve, args=args, daemon=True, name="msn-refine")
         self._proc.start()
         # The worker ignores SIGTERM (the parent shuts it down in order), so multiprocessing's exit handler
         # could not stop it: make sure an owner that never called close() still exits.

@@ -14,3 +14,5 @@ def test_short_load_loses_nothing_and_resumes(cfg):
     assert r["acked"] == r["sent"] > 0
     assert r["resumed_poses"] == r["keyframes"]
     assert 0 < r["resumed_half_way_poses"] <= r["keyframes"]
+    # The CPU accounting sees both sides (serve is busy with the stream, each front-end with its own)
+    assert 0 < r["cpu_s_serve"] <= r["cores"] * r["wall_s"] and r["cpu_s_frontends"] > 0

@@ -1,5 +1,8 @@
 """The multi-start refinement: every start reported, the lowest kept, a failing start never fatal."""
 
+import os
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
@@ -11,7 +14,7 @@ from factors.covariance import isotropic
 from factors.records import FactorKind, FactorRecord
 from msn_backend.backend import Backend
 from msn_backend.config import Initialization
-from msn_backend.graph.refine import Starts, arrays_to_values, refine, tree_values
+from msn_backend.graph.refine import RefinementWorker, Starts, arrays_to_values, refine, tree_values
 from msn_backend.schema import Pose
 from tests.conftest import data_file
 
@@ -138,3 +141,16 @@ def test_a_background_refinement_after_a_large_loop_event_tries_every_start(cfg)
     finally:
         backend.close()
     assert {"estimate", "chordal", "tree", "guess"} <= set(last.details)
+
+
+def test_the_worker_yields_the_cpu_to_the_graph_node(cfg):
+    """Its batch solves run at a lower priority than the process that serves intake and acks."""
+    cfg.refinement.worker_nice = 7
+    worker = RefinementWorker(cfg.refinement)
+    try:
+        worker.wait_ready()
+        stat = Path(f"/proc/{worker._proc.pid}/stat").read_text()
+        nice = int(stat.rsplit(")", 1)[1].split()[16])  # field 19 of proc(5)
+        assert nice == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 7)
+    finally:
+        worker.close()
