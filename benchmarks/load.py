@@ -265,6 +265,8 @@ def run(
             backend.stop(timeout=STOP_TIMEOUT_S)
             stop_s = time.monotonic() - stopping
         serve_rc = backend.proc.returncode
+        summary_file = run_dir / "summary.json"
+        summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
         seqs, duplicated = journal_census(run_dir / "journal.msnj")
         lost = sum(len(set(range(r["acked"])) - seqs.get(r["source"], set())) for r in reports if "failed" not in r)
         resumed, resumed_mid = _resumes(run_dir), _resumes(mid)
@@ -301,6 +303,12 @@ def run(
             "alive_at_end": alive,
             "serve_exit_code": serve_rc,
             "stop_s": stop_s,
+            # serve's own account (summary.json): its updates, and what else blocked its intake meanwhile
+            "serve_updates": summary.get("updates"),
+            "serve_p99_update_ms": summary.get("p99_update_ms"),
+            "serve_max_update_ms": summary.get("max_update_ms"),
+            "serve_refinements_applied": summary.get("refinements_applied"),
+            "serve_chores": summary.get("chores"),
             "kept_up": bool(ok) and len(ok) == len(reports) and all(r["all_acked"] for r in ok) and p99 < 1000.0,
             "achieved_msgs_per_s": sent / max(r["send_s"] for r in ok) if ok else 0.0,
             "resumed_poses": resumed["poses"],

@@ -15,7 +15,7 @@ import time
 import zlib
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gtsam
@@ -101,6 +101,13 @@ class Stats:
     """Held (or waiting) loops it put in."""
     quarantined: int = 0
     """Records left out because the graph could not take them even after damping."""
+    chores: dict[str, list[float]] = field(default_factory=dict)
+    """Work of the graph node beside its updates, by name: [count, total s, max s]. It blocks intake as an update
+    does, so it is where a latency the updates do not explain comes from."""
+
+    def chore(self, name: str, seconds: float) -> None:
+        c = self.chores.setdefault(name, [0, 0.0, 0.0])
+        c[0], c[1], c[2] = c[0] + 1, c[1] + seconds, max(c[2], seconds)
 
 
 def _audit(lp: Loop) -> LoopAudit:
@@ -768,16 +775,24 @@ class Backend:
             # Counted, not a modulo: the service may run housekeeping only every so many updates.
             if self.session is not None and every > 0 and self.stats.updates - self._snapshot_updates >= every:
                 self._snapshot_updates = self.stats.updates
+                t0 = time.perf_counter()
                 self.write_snapshot()
+                self.stats.chore("snapshot", time.perf_counter() - t0)
         now = time.perf_counter()
         if not self._worker_check_due(now):
             return
         self.schedule.checked(now)
         try:
             if self._worker.busy:
-                self._handle_reply(self._worker.poll())
+                reply = self._worker.poll()
+                if reply is not None:
+                    t0 = time.perf_counter()
+                    self._handle_reply(reply)
+                    self.stats.chore("refinement_reply", time.perf_counter() - t0)
             if not self._worker.busy and self.schedule.start_due(now, self.stats.loops_since_refinement):
+                t0 = time.perf_counter()
                 self._start_refinement()
+                self.stats.chore("refinement_request", time.perf_counter() - t0)
         except RuntimeError as exc:
             self._worker_failed(exc)
 
@@ -1206,4 +1221,8 @@ class Backend:
             "p90_update_ms": pct(90),
             "p99_update_ms": pct(99),
             "max_update_ms": 1e3 * self.latency.max_s,
+            "chores": {
+                name: {"count": int(n), "total_s": total, "max_ms": 1e3 * longest}
+                for name, (n, total, longest) in self.stats.chores.items()
+            },
         }

@@ -16,3 +16,4 @@ def test_short_load_loses_nothing_and_resumes(cfg):
     assert 0 < r["resumed_half_way_poses"] <= r["keyframes"]
     # The CPU accounting sees both sides (serve is busy with the stream, each front-end with its own)
     assert 0 < r["cpu_s_serve"] <= r["cores"] * r["wall_s"] and r["cpu_s_frontends"] > 0
+    assert r["serve_updates"] > 0 and "serve_chores" in r

@@ -1,6 +1,7 @@
 """The multi-start refinement: every start reported, the lowest kept, a failing start never fatal."""
 
 import os
+import time
 from pathlib import Path
 
 import gtsam
@@ -154,3 +155,22 @@ def test_the_worker_yields_the_cpu_to_the_graph_node(cfg):
         assert nice == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 7)
     finally:
         worker.close()
+
+
+def test_the_summary_says_how_long_the_chores_beside_the_updates_blocked(cfg):
+    """Requests to the worker and its replies are timed where the graph node does them (housekeeping)."""
+    cfg.loops.trust_frontend_loops = True
+    backend = Backend.create(cfg, None)
+    try:
+        backend.wait_ready()
+        feed(backend, encoded_stream(data_file(SMALL_GRID), cfg))
+        backend.housekeeping()  # starts one if none is in flight
+        while backend._worker.busy:
+            time.sleep(0.05)
+            backend.housekeeping()
+        chores = backend.summary()["chores"]
+    finally:
+        backend.close()
+    assert chores["refinement_request"]["count"] >= 1 and chores["refinement_reply"]["count"] >= 1
+    for c in chores.values():
+        assert 0 < c["max_ms"] <= 1e3 * c["total_s"] + 1e-9
