@@ -187,11 +187,9 @@ class Assembler:
         record = record_from_relative(self.next_record_id, msg, a.key, b.key, g.loop_kernel, g.loop_kernel_param)
         return Plan(msg, [record])
 
-    def _allocator(self, robot: str) -> Allocator:
-        if robot not in self._allocators:
-            c = self.submap_cfg
-            self._allocators[robot] = Allocator(c.delta_dist, c.delta_vis, c.half_extent_m, c.far_m)
-        return self._allocators[robot]
+    def _new_allocator(self) -> Allocator:
+        c = self.submap_cfg
+        return Allocator(c.delta_dist, c.delta_vis, c.half_extent_m, c.far_m)
 
     def _anchor_records(self, msg: Keyframe, kf: KeyframeState, record_id: int) -> list[FactorRecord]:
         """A keyframe with an image that opens a submap anchors it: the ``s`` node, tied by a tight factor.
@@ -201,7 +199,7 @@ class Assembler:
         if msg.rgb is None or msg.intrinsics is None:
             return []
         kf.intrinsics = msg.intrinsics
-        allocator = self._allocator(msg.robot)  # a new robot's allocator is empty: making it changes nothing
+        allocator = self._allocators.get(msg.robot) or self._new_allocator()  # a new robot's: kept by apply
         reason = allocator.decide(msg.intrinsics, pose3_from_msg(msg.T_world_cam).matrix())
         if reason is None:
             return []
@@ -236,7 +234,8 @@ class Assembler:
     def _allocate(self, kf: KeyframeState) -> None:
         if kf.intrinsics is None:
             return
-        decision = self._allocator(kf.robot).add(kf.id, kf.intrinsics, pose3_from_msg(kf.T_world_cam).matrix())
+        allocator = self._allocators.setdefault(kf.robot, self._new_allocator())
+        decision = allocator.add(kf.id, kf.intrinsics, pose3_from_msg(kf.T_world_cam).matrix())
         kf.intrinsics = None
         assert (decision.reason is None) == (kf.submap is None)
         if kf.submap is not None:

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from factors.records import FactorKind
+from msn_backend import schema
 from msn_backend.errors import InputRejected
+from msn_backend.imaging import encode_rgb_jpeg
 from msn_backend.node.assembler import Assembler, KeyframeMissing
 from msn_backend.schema import Keyframe, Pose, RelativeKind, RelativePose
 
@@ -27,6 +29,13 @@ def rel(seq, a, b, robot="r1", kind=RelativeKind.ODOMETRY, source=None, to_robot
         source=source or f"fe-{robot}", seq=seq, stamp_ns=b, robot=robot, kind=kind, from_id=a, to_id=b,
         to_robot=to_robot, T_from_to=Pose(t=[1.0, 0.0, 0.0], q=[0.0, 0.0, 0.0, 1.0]), covariance=COV,
     )  # fmt: skip
+
+
+def image_kf(seq, kf_id, robot="r1"):
+    """A keyframe with a (tiny) image: it takes part in submap allocation."""
+    k = schema.Intrinsics(fx=2.0, fy=2.0, cx=4.0, cy=3.0, width=8, height=6)
+    rgb = encode_rgb_jpeg(np.full((6, 8, 3), 128, np.uint8))
+    return msgspec.structs.replace(kf(seq, kf_id, robot=robot), intrinsics=k, rgb=rgb)
 
 
 @pytest.fixture
@@ -65,6 +74,10 @@ def test_a_plan_changes_nothing_whether_it_refuses_or_not(asm):
         assert state(asm) == before, msg
         assert info.value.reason
     assert isinstance(pytest.raises(InputRejected, asm.plan, rel(8, 1, 9)).value, KeyframeMissing)
+    # A new robot's first keyframe with an image opens its first submap: planned without making its allocator.
+    plan = take(asm, image_kf(10, 0, robot="r3"))
+    assert [r.kind for r in plan.records] == [FactorKind.PRIOR, FactorKind.SUBMAP_ANCHOR]
+    assert asm.submap_anchors == {("r3", 0): 0}
     # A loop from another source between r1's keyframes is taken.
     assert [r.kind for r in take(asm, rel(9, 1, 0, kind=RelativeKind.LOOP, source="detector")).records] == [
         FactorKind.LOOP
