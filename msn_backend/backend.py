@@ -8,6 +8,7 @@ graph, bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import logging
 import math
@@ -105,9 +106,16 @@ class Stats:
     """Work of the graph node beside its updates, by name: [count, total s, max s]. It blocks intake as an update
     does, so it is where a latency the updates do not explain comes from."""
 
-    def chore(self, name: str, seconds: float) -> None:
-        c = self.chores.setdefault(name, [0, 0.0, 0.0])
-        c[0], c[1], c[2] = c[0] + 1, c[1] + seconds, max(c[2], seconds)
+    @contextlib.contextmanager
+    def chore(self, name: str):
+        """Time the block as one run of chore ``name``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            seconds = time.perf_counter() - t0
+            c = self.chores.setdefault(name, [0, 0.0, 0.0])
+            c[0], c[1], c[2] = c[0] + 1, c[1] + seconds, max(c[2], seconds)
 
 
 def _audit(lp: Loop) -> LoopAudit:
@@ -200,10 +208,6 @@ class Backend:
     @property
     def last_keyframe(self) -> dict[str, KeyframeState]:
         return self.assembler.last_keyframe
-
-    @property
-    def owners(self) -> dict[str, str]:
-        return self.assembler.owners
 
     @property
     def submap_anchors(self) -> dict[tuple[str, int], int]:
@@ -775,9 +779,8 @@ class Backend:
             # Counted, not a modulo: the service may run housekeeping only every so many updates.
             if self.session is not None and every > 0 and self.stats.updates - self._snapshot_updates >= every:
                 self._snapshot_updates = self.stats.updates
-                t0 = time.perf_counter()
-                self.write_snapshot()
-                self.stats.chore("snapshot", time.perf_counter() - t0)
+                with self.stats.chore("snapshot"):
+                    self.write_snapshot()
         now = time.perf_counter()
         if not self._worker_check_due(now):
             return
@@ -786,13 +789,11 @@ class Backend:
             if self._worker.busy:
                 reply = self._worker.poll()
                 if reply is not None:
-                    t0 = time.perf_counter()
-                    self._handle_reply(reply)
-                    self.stats.chore("refinement_reply", time.perf_counter() - t0)
+                    with self.stats.chore("refinement_reply"):
+                        self._handle_reply(reply)
             if not self._worker.busy and self.schedule.start_due(now, self.stats.loops_since_refinement):
-                t0 = time.perf_counter()
-                self._start_refinement()
-                self.stats.chore("refinement_request", time.perf_counter() - t0)
+                with self.stats.chore("refinement_request"):
+                    self._start_refinement()
         except RuntimeError as exc:
             self._worker_failed(exc)
 

@@ -62,7 +62,6 @@ class KeyframeMissing(InputRejected):
     it waits for it."""
 
     def __init__(self, msg: object, field: str, robot: str, kf_id: int):
-        self.robot, self.kf_id = robot, kf_id
         super().__init__(msg, field, f"unknown keyframe {robot}/{kf_id}", final=False)
 
 
