@@ -1049,9 +1049,11 @@ class Backend:
             verb = "reinstated" if lp.status is LoopStatus.REJECTED else "confirmed"
             self.stats.reinstatements += verb == "reinstated"
             self.stats.confirmations += verb == "confirmed"
-            self.loops.reinstate(
-                lp, f"{verb}: residual d2 {v:.3g} <= {limit:.3g} at the consistency solution over all {n} loops"
-            )
+            if v <= limit:
+                why = f"residual d2 {v:.3g} <= {limit:.3g}"
+            else:  # the chi-square tail: cheaper in than out (see consistency.check)
+                why = f"residual d2 {v:.3g} in the tail above {limit:.3g}, under the outlier's price"
+            self.loops.reinstate(lp, f"{verb}: {why} at the consistency solution over all {n} loops")
         self.stats.retractions += len(remove)
         if entry.keys:
             values = arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7))

@@ -391,6 +391,12 @@ def check(
     # Trials: a loop the layers let through that no proposal could agree with may close a drift alone (its
     # residual left out is its whole innovation, and DCS ignores it). Each goes in if the cost falls with it.
     trials = sorted((i for i in more if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]
+    # Once in, a loop counts at its residual as long as that is under the outlier's price: with honest
+    # covariances (the fence does not bind) that is what truncated least squares keeps. The quantile alone
+    # leaves out N (1 - p) true loops of N by chance: 6 of sphere_bignoise_vertex3's 6,448 (d2 1,908-2,279 at
+    # the best known optimum against a threshold of 1,888), 0.2 % on its error. Overstated covariances keep the
+    # quantile: there the price is what a bent map pays for a false loop.
+    admit = OUTLIER_COST * t if t >= limit else t
     started = time.perf_counter()
     for i in trials:
         if time.perf_counter() > deadline:
@@ -402,7 +408,7 @@ def check(
         # In only if it agrees once in: a false local loop (two poses a few steps apart said to coincide) bends
         # the map a little and lowers the cost while it still disagrees (CSAIL: d2 33.6 -> 14.3 against a
         # threshold of 11.4; two such loops put a third on the map's error).
-        if tried.cost < best.cost and tried.residual[i] <= t:
+        if tried.cost < best.cost and tried.residual[i] <= admit:
             best = tried
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
