@@ -23,7 +23,6 @@ import gtsam
 import numpy as np
 
 from factors.builders import (
-    array_from_pose3,
     between_record,
     msg_from_pose3,
     pose3_from_msg,
@@ -130,8 +129,8 @@ def _audit(lp: Loop) -> LoopAudit:
         layer=lp.layer.value,
         reason=lp.reason,
         numbers={k: float(v) for k, v in lp.numbers.items()},
-        T_from_to=array_from_pose3(lp.T_from_to).tolist() if lp.T_from_to is not None else None,
-        covariance=lp.covariance.ravel().tolist() if lp.covariance is not None else None,
+        T_from_to=lp.sent[0] if lp.sent is not None else None,
+        covariance=lp.sent[1] if lp.sent is not None else None,
         record_id=lp.record_id,
     )
 
@@ -547,7 +546,7 @@ class Backend:
         """The same factor written from the loop's newer end."""
         o, g = lp.oriented, self.cfg.graph
         return between_record(
-            lp.record_id, FactorKind.LOOP, o.key_new, o.key_old, msg_from_pose3(o.T_new_old), o.cov,
+            lp.record_id, FactorKind.LOOP, o.key_new, o.key_old, o.measurement, o.cov_flat,
             g.loop_kernel, self._loop_kernel_param(), lp.origin,
         )  # fmt: skip
 

@@ -18,11 +18,13 @@ import gtsam
 import networkx as nx
 import numpy as np
 
+from factors.builders import msg_from_pose3
 from factors.records import Origin
 from msn_backend.config import LoopConfig
 from msn_backend.loops import gates
 from msn_backend.loops.index import DescriptorIndex
 from msn_backend.loops.verify import FeatureSet, verify
+from msn_backend.schema import Pose
 
 log = logging.getLogger(__name__)
 
@@ -79,9 +81,15 @@ class Oriented:
     cov: np.ndarray
     info: np.ndarray | None = field(init=False, repr=False)
     """``cov`` inverted once: every update's post-check scores the loop again."""
+    measurement: Pose | None = field(init=False, repr=False)
+    cov_flat: list[float] | None = field(init=False, repr=False)
+    """The factor's measurement and covariance as a record holds them, made once: every consistency check
+    writes every loop's record (9,600 loops at 40,000 poses), and a Pose costs 9 us to make."""
 
     def __post_init__(self) -> None:
         self.info = gates.information(self.cov)
+        self.measurement = msg_from_pose3(self.T_new_old)
+        self.cov_flat = np.asarray(self.cov, dtype=float).ravel().tolist()
 
     def residual_d2(self, T_est_new_old: gtsam.Pose3) -> float:
         """:func:`gates.residual_d2` of the measurement against an estimate of T_new_old."""
@@ -109,6 +117,9 @@ class Loop:
     record_id: int = -1
     oriented: Oriented | None = None
     """Set once the loop has a measurement."""
+    sent: tuple[list[float], list[float]] | None = None
+    """T_from_to as [x y z qx qy qz qw] and the covariance row-major, set with ``oriented``: every snapshot lists
+    every loop's audit."""
 
     def decide(self, status: LoopStatus, layer: LoopLayer, reason: str) -> Loop:
         self.status, self.layer, self.reason = status, layer, reason
@@ -327,6 +338,8 @@ class LoopCloser:
         return loop
 
     def _orient(self, lp: Loop) -> None:
+        p = msg_from_pose3(lp.T_from_to)
+        lp.sent = (p.t + p.q, np.asarray(lp.covariance, dtype=float).ravel().tolist())
         a = self._arrival.get((lp.robot_from, lp.id_from), lp.id_from)
         b = self._arrival.get((lp.robot_to, lp.id_to), lp.id_to)
         if a >= b:
