@@ -81,8 +81,8 @@ class Oriented:
     cov: np.ndarray
     info: np.ndarray | None = field(init=False, repr=False)
     """``cov`` inverted once: every update's post-check scores the loop again."""
-    measurement: Pose | None = field(init=False, repr=False)
-    cov_flat: list[float] | None = field(init=False, repr=False)
+    measurement: Pose = field(init=False, repr=False)
+    cov_flat: list[float] = field(init=False, repr=False)
     """The factor's measurement and covariance as a record holds them, made once: every consistency check
     writes every loop's record (9,600 loops at 40,000 poses), and a Pose costs 9 us to make."""
 

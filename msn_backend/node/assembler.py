@@ -198,7 +198,9 @@ class Assembler:
         if msg.rgb is None or msg.intrinsics is None:
             return []
         kf.intrinsics = msg.intrinsics
-        allocator = self._allocators.get(msg.robot) or self._new_allocator()  # a new robot's: kept by apply
+        allocator = self._allocators.get(msg.robot)
+        if allocator is None:
+            allocator = self._new_allocator()  # a new robot's: apply makes and keeps its own
         reason = allocator.decide(msg.intrinsics, pose3_from_msg(msg.T_world_cam).matrix())
         if reason is None:
             return []
@@ -233,7 +235,9 @@ class Assembler:
     def _allocate(self, kf: KeyframeState) -> None:
         if kf.intrinsics is None:
             return
-        allocator = self._allocators.setdefault(kf.robot, self._new_allocator())
+        allocator = self._allocators.get(kf.robot)
+        if allocator is None:
+            allocator = self._allocators[kf.robot] = self._new_allocator()
         decision = allocator.add(kf.id, kf.intrinsics, pose3_from_msg(kf.T_world_cam).matrix())
         kf.intrinsics = None
         assert (decision.reason is None) == (kf.submap is None)
