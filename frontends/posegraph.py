@@ -1,7 +1,9 @@
 """Pose-graph files (g2o, TORO) read into the message stream a robot would send.
 
 Supported lines: ``VERTEX_SE3:QUAT``, ``EDGE_SE3:QUAT`` (g2o 3D); ``VERTEX_SE2``, ``EDGE_SE2`` (g2o 2D);
-``VERTEX2``, ``EDGE2``, ``VERTEX3``, ``EDGE3`` (TORO). ``FIX`` lines are ignored. 2D graphs are lifted to
+``VERTEX2``, ``EDGE2``, ``VERTEX3``, ``EDGE3`` (TORO). ``FIX`` lines and TORO's ``EQUIV`` lines (which poses are
+the same place: an annotation, as in GTSAM's ``w10000.graph``, whose loops are edges too) are ignored, as GTSAM's
+readers ignore them. 2D graphs are lifted to
 planar 3D: Pose2 ``(x, y, theta)`` becomes a Pose3 rotated about z, with tight sigmas on the out-of-plane
 dimensions. Information matrices follow ``gtsam.readG2o``: g2o ``[trans, rot]`` is permuted to GTSAM's
 ``[rot, trans]``; TORO ``EDGE3`` information is taken in GTSAM order as GTSAM's reader does.
@@ -196,10 +198,12 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         kinds.add("2d")
     elif tag == "FIX":
         _ids(rest, 1)
+    elif tag == "EQUIV":
+        _ids(rest, 2)
     else:
         raise ValueError(
             "unsupported record type (expected VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX_SE2, EDGE_SE2, "
-            "VERTEX2, EDGE2, VERTEX3, EDGE3 or FIX)"
+            "VERTEX2, EDGE2, VERTEX3, EDGE3, FIX or EQUIV)"
         )
 
 

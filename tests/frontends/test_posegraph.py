@@ -57,6 +57,20 @@ def test_gtsam_shipped_toro_3d():
         np.testing.assert_allclose(ref.at(n).noiseModel().covariance(), ours.edges[n].covariance, rtol=1e-9)
 
 
+def test_toro_equiv_annotations_are_ignored_as_gtsam_does():
+    """GTSAM's w10000.graph (10,000 poses) ends with 5,875 EQUIV lines: which poses are the same place, each also
+    an edge. The file must load as gtsam.load2D loads it, not fail on them."""
+    path = gtsam.findExampleDataFile("w10000")
+    ours = read_pose_graph(path)
+    ref, values = gtsam.load2D(path)
+    assert len(ours.edges) == ref.size() and len(ours.vertices) == values.size()
+    for n in (0, 9998, 20000, ref.size() - 1):
+        f, e = ref.at(n), ours.edges[n]
+        assert list(f.keys()) == [e.i, e.j]
+        p, m = f.measured(), pose3_from_msg(e.T_i_j)
+        np.testing.assert_allclose([p.x(), p.y(), p.theta()], [m.x(), m.y(), m.rotation().yaw()], atol=1e-12)
+
+
 def check_stream(graph):
     sent: set[int] = set()
     used = []
