@@ -152,6 +152,9 @@ def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGr
     if "2d" in kinds and "3d" in kinds:
         raise PoseGraphError(f"{path}: mixes 2D and 3D records")
     graph.planar = "2d" in kinds
+    if not graph.edges and graph.skipped:
+        raise PoseGraphError(f"{path}: no usable edges: all {len(graph.skipped)} were skipped, the first: "
+                             f"{graph.skipped[0]}")  # fmt: skip
     if not graph.edges:
         raise PoseGraphError(f"{path}: no edges")
     return graph

@@ -137,6 +137,15 @@ def test_an_edge_with_an_indefinite_information_matrix_is_skipped_with_its_line(
     assert len(plan(graph)) == 4
 
 
+def test_a_file_whose_every_edge_is_skipped_says_why(tmp_path):
+    """GTSAM's w20000.txt writes its EDGE2 noise in an order in which TORO's information has a zero diagonal: the
+    error names how many edges were skipped and the first one's line and reason, not just "no edges"."""
+    p = tmp_path / "all-bad.graph"
+    p.write_text("EDGE2 0 1 1 0 0 3.16228 0 0 3.16228 0 5\nEDGE2 1 2 1 0 0 3.16228 0 0 3.16228 0 5\n")
+    with pytest.raises(PoseGraphError, match=r"no usable edges: all 2 were skipped, the first: .*:1: EDGE2"):
+        read_pose_graph(p)
+
+
 def test_disconnected_graph(tmp_path):
     p = tmp_path / "two.g2o"
     p.write_text("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 5 6 1 0 0 1 0 0 1 0 1\n")
