@@ -157,6 +157,10 @@ class GraphNode:
             result = self.backend.commit(housekeeping=False)
             if result is not None:
                 self._publish_new(result.new_keys)
+            # Acks before the back-substitution and the chores (a snapshot or a re-seed takes seconds at tens of
+            # thousands of poses): what the commit made durable is acknowledged now, not after them.
+            self._publish_acks()
+            if result is not None:
                 self._settle(inbound)
         if samples_only:
             self.backend.housekeeping()
