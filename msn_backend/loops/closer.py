@@ -274,8 +274,11 @@ class LoopCloser:
         return loop
 
     def note_odometry(self, robot: str, from_id: int, to_id: int, T: gtsam.Pose3, cov: np.ndarray) -> None:
+        cov = np.asarray(cov, dtype=float).reshape(6, 6)
+        if to_id < from_id:  # written newer -> older (GTSAM's w10000.graph): the same step, reversed exactly
+            T, cov = gates.reversed_measurement(T, cov)
+            from_id, to_id = to_id, from_id
         if to_id > from_id:
-            cov = np.asarray(cov, dtype=float).reshape(6, 6)
             self._odometry[(robot, from_id)] = _Step(to_id, T, cov)
             self._extend_chain(robot, from_id, to_id, T, cov)
             if self._tip.get(robot, from_id) != from_id:

@@ -74,14 +74,17 @@ def test_the_gate_uses_the_joint_marginal_of_the_two_poses(gated):
     backend.close()
 
 
-def test_the_direction_a_loop_is_written_in_changes_no_decision(cfg):
-    """smallGrid3D with 20 false loops, once as the file writes its loops (older -> newer), once reversed."""
+def test_the_direction_an_edge_is_written_in_changes_no_decision(cfg):
+    """smallGrid3D with 20 false loops, once as the file writes its edges (older -> newer), once with its loops
+    reversed, once with every edge reversed: GTSAM's w10000.graph writes its odometry newer -> older, and the
+    layers then had no odometry chain (PCM refused every group of loops closing a drift for want of one)."""
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
     clean = robust.read_pose_graph(path, cfg.graph.planar_lift_sigma)
     spoiled = robust.with_edges(clean, clean.edges + robust.spoil(clean, robust.OutlierKind.RANDOM, 20, seed=3))
     flipped = robust.with_edges(
         spoiled, [e if robust.is_odometry(e) else robust.reversed_edge(e) for e in spoiled.edges]
     )
+    backwards = robust.with_edges(spoiled, [robust.reversed_edge(e) for e in spoiled.edges])
 
     def decisions(graph):
         backend = Backend.create(cfg, None, workers=False)
@@ -94,16 +97,21 @@ def test_the_direction_a_loop_is_written_in_changes_no_decision(cfg):
 
     a, backend = decisions(spoiled)
     b, _ = decisions(flipped)
+    c, _ = decisions(backwards)
     assert len(a) == 173 + 20 and a == b
+    assert c == a
     false = {frozenset((e.i, e.j)) for e in spoiled.edges[len(clean.edges) :]}
     accepted = {k for k, s in a.items() if s is LoopStatus.ACCEPTED}
     assert not accepted & false
     assert len(accepted) >= 0.99 * 173  # measured: 172 of the 173 true loops
 
 
-def test_pcm_windows_use_the_newer_end(gated):
+@pytest.mark.parametrize("odometry_backwards", [False, True])
+def test_pcm_windows_use_the_newer_end(gated, odometry_backwards):
     """Loops written older -> newer, one per keyframe, closing a drift: judged at their older end, they aged out
-    of the window before company came (the bug: refused unless three arrived together)."""
+    of the window before company came (the bug: refused unless three arrived together). The same with the
+    odometry written newer -> older, as GTSAM's w10000.graph writes it: PCM compared no pair of loops, having no
+    odometry chain between their ends."""
     gated.loops.mahalanobis = False  # every loop goes to PCM...
     gated.refinement.enabled = False  # ...and PCM decides alone (nothing is held for a consistency check)
     gt = circle()
@@ -117,7 +125,12 @@ def test_pcm_windows_use_the_newer_end(gated):
         z = noisy(gt[i - 1].between(gt[i]), ODO_SIGMA, robot.rng)
         T = T.compose(z)
         backend.submit(robot.keyframe(i, T))
-        backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
+        if odometry_backwards:
+            z_back, cov = gates.reversed_measurement(z, np.diag(ODO_SIGMA**2))
+            m = robot.relative(i, i - 1, z_back, ODO_SIGMA, RelativeKind.ODOMETRY)
+            backend.submit(msgspec.structs.replace(m, covariance=cov.ravel().tolist()))
+        else:
+            backend.submit(robot.relative(i - 1, i, z, ODO_SIGMA, RelativeKind.ODOMETRY))
         if i >= 70:  # from the older keyframe i - 70 to the new one i
             T_old_new, cov = gates.reversed_measurement(noisy(gt[i].between(gt[i - 70]), LOOP_SIGMA, rng),
                                                         np.diag(LOOP_SIGMA**2))  # fmt: skip
