@@ -42,6 +42,13 @@ class BadEdge(ValueError):
     definite): it is skipped with a warning naming its line, as the backend would refuse it."""
 
 
+def _given_covariance(cov: np.ndarray) -> np.ndarray:
+    eig = np.linalg.eigvalsh(cov).min()
+    if not eig > 0:
+        raise BadEdge(f"covariance is not positive definite (smallest eigenvalue {eig:.3g})")
+    return cov
+
+
 def _covariance(info: np.ndarray) -> np.ndarray:
     try:
         return information_to_covariance(info)
@@ -152,6 +159,12 @@ def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGr
     if "2d" in kinds and "3d" in kinds:
         raise PoseGraphError(f"{path}: mixes 2D and 3D records")
     graph.planar = "2d" in kinds
+    if "edge2-covariance" in kinds:
+        log.warning(
+            "%s: EDGE2 noise with a zero on TORO's information diagonal was read as an upper-triangle covariance,"
+            " as gtsam.load2D's automatic noise format reads it",
+            path,
+        )
     if not graph.edges and graph.skipped:
         raise PoseGraphError(f"{path}: no usable edges: all {len(graph.skipped)} were skipped, the first: "
                              f"{graph.skipped[0]}")  # fmt: skip
@@ -193,10 +206,16 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         v = _floats(rest[2:], 3 + 6, "measurement + information")
         if tag == "EDGE_SE2":  # I11 I12 I13 I22 I23 I33
             info = upper_triangle_to_matrix(v[3:], 3)
+            cov = _covariance(info)
+        elif v[3] * v[5] * v[6] == 0.0 and v[3] * v[6] * v[8] != 0.0:
+            # A zero on TORO's information diagonal but none on an upper triangle's: not TORO's order.
+            # gtsam.load2D's automatic format reads these as an upper-triangle covariance (w100_30.g2o, w20000.txt).
+            cov = _given_covariance(upper_triangle_to_matrix(v[3:], 3))
+            kinds.add("edge2-covariance")
         else:  # TORO: I11 I12 I22 I33 I13 I23
             i11, i12, i22, i33, i13, i23 = v[3:]
-            info = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
-        cov = _lift_planar_cov(_covariance(info), sigma)
+            cov = _covariance(np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]]))
+        cov = _lift_planar_cov(cov, sigma)
         _add_edge(graph, Edge(i, j, _planar_pose(*v[0:3]), cov, lineno))
         kinds.add("2d")
     elif tag == "FIX":

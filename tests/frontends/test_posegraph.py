@@ -138,12 +138,25 @@ def test_an_edge_with_an_indefinite_information_matrix_is_skipped_with_its_line(
 
 
 def test_a_file_whose_every_edge_is_skipped_says_why(tmp_path):
-    """GTSAM's w20000.txt writes its EDGE2 noise in an order in which TORO's information has a zero diagonal: the
-    error names how many edges were skipped and the first one's line and reason, not just "no edges"."""
+    """The error names how many edges were skipped and the first one's line and reason, not just "no edges"."""
     p = tmp_path / "all-bad.graph"
-    p.write_text("EDGE2 0 1 1 0 0 3.16228 0 0 3.16228 0 5\nEDGE2 1 2 1 0 0 3.16228 0 0 3.16228 0 5\n")
+    p.write_text("EDGE2 0 1 1 0 0 1 5 1 1 0 0\nEDGE2 1 2 1 0 0 1 5 1 1 0 0\n")
     with pytest.raises(PoseGraphError, match=r"no usable edges: all 2 were skipped, the first: .*:1: EDGE2"):
         read_pose_graph(p)
+
+
+@pytest.mark.parametrize("name", ["w100_30.g2o", "w20000.txt"])
+def test_edge2_noise_that_is_not_in_toro_order_is_read_as_gtsam_load2d_reads_it(name, caplog):
+    """GTSAM's w100_30.g2o and w20000.txt (20,061 poses) write EDGE2 noise with a zero on TORO's information
+    diagonal (every edge was skipped); gtsam.load2D's automatic format reads it as an upper-triangle covariance."""
+    path = gtsam.findExampleDataFile(name)
+    ours = read_pose_graph(path)
+    ref, _ = gtsam.load2D(path)
+    assert len(ours.edges) == ref.size() and not ours.skipped
+    for n in (0, ref.size() // 2, ref.size() - 1):
+        idx = [3, 4, 2]
+        np.testing.assert_allclose(ref.at(n).noiseModel().covariance(), ours.edges[n].covariance[np.ix_(idx, idx)])
+    assert any("upper-triangle covariance" in r.message for r in caplog.records)
 
 
 def test_disconnected_graph(tmp_path):
