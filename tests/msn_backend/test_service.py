@@ -105,6 +105,52 @@ def test_back_substitution_runs_ahead_only_while_no_input_waits(cfg, monkeypatch
     backend.close()
 
 
+def test_acks_go_out_before_the_back_substitution_and_the_chores(cfg, monkeypatch):
+    """What a commit acknowledged is published before the back-substitution and the chores: a snapshot or a
+    refinement's re-seed takes seconds at tens of thousands of poses, and acks waited behind them."""
+    from msn_backend.backend import Backend
+    from msn_backend.service import GraphNode
+    from msn_backend.wire import inbound_kind
+
+    done: list[str] = []
+
+    class Session:  # the router session, as far as _put sees it
+        def put(self, key, payload, **_):
+            done.append("ack" if key.endswith("/out/ack") else "put")
+
+    class Channel:  # Zenoh's FIFO channel, as far as _step sees it
+        def __init__(self, items=()):
+            self.items = list(items)
+
+        def try_recv(self):
+            return self.items.pop(0) if self.items else None
+
+    class Sample:
+        def __init__(self, key: str, msg):
+            self.key_expr, self.encoding, self._raw = key, schema.encoding_of(type(msg)), schema.encode(msg)
+            self.payload = self
+
+        def to_bytes(self) -> bytes:
+            return self._raw
+
+    cfg.zenoh.moved_poses_max_delay_s = 3600.0  # no chore is overdue: each step runs both once input pauses
+    backend = Backend.create(cfg, None, workers=False)
+    node = GraphNode(cfg, backend, session=Session())
+    monkeypatch.setattr(backend, "housekeeping_due", lambda: True)
+    monkeypatch.setattr(backend, "housekeeping", lambda: done.append("housekeeping"))
+    monkeypatch.setattr(backend, "settle", lambda: done.append("settle"))
+    batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
+    for batch in batches[:2]:
+        samples = [Sample(node.keys.inbound(m.robot, inbound_kind(m)), m) for m in batch]
+        node._step(Channel(samples), Channel(), Channel(), Channel())
+    assert done.count("ack") == 2 and done.count("housekeeping") == 2, done
+    for n in range(2):
+        ack = [i for i, d in enumerate(done) if d == "ack"][n]
+        assert ack < [i for i, d in enumerate(done) if d == "settle"][n], done
+        assert ack < [i for i, d in enumerate(done) if d == "housekeeping"][n], done
+    backend.close()
+
+
 def test_stream_end_to_end(backend_process, tmp_path):
     backend = backend_process()
     batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
