@@ -10,6 +10,7 @@ thread. When samples pile up, the worker takes them as one batch and makes one i
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -47,6 +48,13 @@ HOLD_S = 0.005
 """Measurements between poses the graph has (the tail of a burst that came apart, a loop detector's loops) wait
 this long for the next keyframe, so that one iSAM2 update takes both: alone, they cost an update of their own
 that the next pose waits behind (15-36 ms on sphere2500, 10-30 times per closed-loop run)."""
+GC_FREEZE_EVERY_UPDATES = 500
+"""The graph node moves what it has built so far (records, keyframes, loops: almost nothing of it is ever cyclic
+garbage) out of the cyclic collector's reach after this many updates. Python's full collections scan every tracked
+object and come each time the heap grew by a quarter: with 8 load robots, in process, a full collection at 48,000
+poses stopped the graph node for 0.44 s (the longest step: 0.51 s), and frozen every 500 updates for 0.08 s (the
+longest step 0.10 s). What is frozen and later freed by its reference count goes as before; only a cycle among
+frozen objects would stay."""
 CHANNEL = 100_000
 EXIT_FATAL = 70
 """Exit status after a fatal error (EX_SOFTWARE): the journal is intact, ``serve --resume`` carries on."""
@@ -75,6 +83,7 @@ class GraphNode:
         self._fresh: tuple[int, set[int]] = (0, set())  # (version, keys) of the last new-poses publish
         self._moved_at = 0.0  # when what moved was last published
         self._housekept_at = 0.0  # when the backend's housekeeping last ran
+        self._frozen_at = -GC_FREEZE_EVERY_UPDATES  # the graph version at the last gc.freeze()
         self._stash: list = []  # samples taken while deciding whether to do the chores
         self._held_since: float | None = None  # when uncommitted measurements began to wait for a keyframe
         self._started = time.time()
@@ -310,6 +319,15 @@ class GraphNode:
     def _housekeeping(self) -> None:
         self._housekept_at = time.monotonic()
         self.backend.housekeeping()
+        self._freeze_garbage_collection()
+
+    def _freeze_garbage_collection(self) -> None:
+        """See :data:`GC_FREEZE_EVERY_UPDATES`; counted in graph versions (an update or a re-seed each), and a
+        resumed session's replay counts as its first ones."""
+        version = self.backend.graph_version
+        if version - self._frozen_at >= GC_FREEZE_EVERY_UPDATES:
+            self._frozen_at = version
+            gc.freeze()
 
     def _input_pauses(self, inbound) -> bool:
         """Whether no input arrives within ``CHORES_LINGER_S`` (what does arrive is kept for the next step)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import random
 import signal
@@ -105,12 +106,36 @@ def test_back_substitution_runs_ahead_only_while_no_input_waits(cfg, monkeypatch
     backend.close()
 
 
+class _Channel:  # Zenoh's FIFO channel, as far as GraphNode._step sees it
+    def __init__(self, items=()):
+        self.items = list(items)
+
+    def try_recv(self):
+        return self.items.pop(0) if self.items else None
+
+
+class _Sample:  # a Zenoh sample, as far as GraphNode._ingest sees it
+    def __init__(self, key: str, msg):
+        self.key_expr, self.encoding, self._raw = key, schema.encoding_of(type(msg)), schema.encode(msg)
+        self.payload = self
+
+    def to_bytes(self) -> bytes:
+        return self._raw
+
+
+def _step_through(node, batches) -> None:
+    from msn_backend.wire import inbound_kind
+
+    for batch in batches:
+        samples = [_Sample(node.keys.inbound(m.robot, inbound_kind(m)), m) for m in batch]
+        node._step(_Channel(samples), _Channel(), _Channel(), _Channel())
+
+
 def test_acks_go_out_before_the_back_substitution_and_the_chores(cfg, monkeypatch):
     """What a commit acknowledged is published before the back-substitution and the chores: a snapshot or a
     refinement's re-seed takes seconds at tens of thousands of poses, and acks waited behind them."""
     from msn_backend.backend import Backend
     from msn_backend.service import GraphNode
-    from msn_backend.wire import inbound_kind
 
     done: list[str] = []
 
@@ -118,36 +143,41 @@ def test_acks_go_out_before_the_back_substitution_and_the_chores(cfg, monkeypatc
         def put(self, key, payload, **_):
             done.append("ack" if key.endswith("/out/ack") else "put")
 
-    class Channel:  # Zenoh's FIFO channel, as far as _step sees it
-        def __init__(self, items=()):
-            self.items = list(items)
-
-        def try_recv(self):
-            return self.items.pop(0) if self.items else None
-
-    class Sample:
-        def __init__(self, key: str, msg):
-            self.key_expr, self.encoding, self._raw = key, schema.encoding_of(type(msg)), schema.encode(msg)
-            self.payload = self
-
-        def to_bytes(self) -> bytes:
-            return self._raw
-
     cfg.zenoh.moved_poses_max_delay_s = 3600.0  # no chore is overdue: each step runs both once input pauses
     backend = Backend.create(cfg, None, workers=False)
     node = GraphNode(cfg, backend, session=Session())
     monkeypatch.setattr(backend, "housekeeping_due", lambda: True)
     monkeypatch.setattr(backend, "housekeeping", lambda: done.append("housekeeping"))
     monkeypatch.setattr(backend, "settle", lambda: done.append("settle"))
-    batches = graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")
-    for batch in batches[:2]:
-        samples = [Sample(node.keys.inbound(m.robot, inbound_kind(m)), m) for m in batch]
-        node._step(Channel(samples), Channel(), Channel(), Channel())
+    _step_through(node, graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")[:2])
     assert done.count("ack") == 2 and done.count("housekeeping") == 2, done
     for n in range(2):
         ack = [i for i, d in enumerate(done) if d == "ack"][n]
         assert ack < [i for i, d in enumerate(done) if d == "settle"][n], done
         assert ack < [i for i, d in enumerate(done) if d == "housekeeping"][n], done
+    backend.close()
+
+
+def test_the_graph_node_freezes_what_it_built_out_of_the_full_collections(cfg, monkeypatch):
+    """Every GC_FREEZE_EVERY_UPDATES graph versions, and once at the start (what startup or a replay built)."""
+    from msn_backend import service
+    from msn_backend.backend import Backend
+
+    class Session:
+        def put(self, *_, **__):
+            pass
+
+    cfg.zenoh.moved_poses_max_delay_s = 3600.0
+    backend = Backend.create(cfg, None, workers=False)
+    node = service.GraphNode(cfg, backend, session=Session())
+    frozen_at: list[int] = []
+    monkeypatch.setattr(service, "GC_FREEZE_EVERY_UPDATES", 3)
+    monkeypatch.setattr(service.gc, "freeze", lambda: frozen_at.append(backend.graph_version))
+    monkeypatch.setattr(backend, "housekeeping_due", lambda: True)
+    _step_through(node, graph_batches("posegraphs/smallGrid3D/smallGrid3D.g2o")[:10])
+    assert backend.graph_version >= 9
+    assert frozen_at[0] <= 1 and len(frozen_at) == 1 + (backend.graph_version - frozen_at[0]) // 3, frozen_at
+    assert all(b - a >= 3 for a, b in itertools.pairwise(frozen_at)), frozen_at
     backend.close()
 
 
