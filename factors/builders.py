@@ -61,6 +61,21 @@ def quaternions_xyzw(R: np.ndarray) -> np.ndarray:
     return q
 
 
+def compose_rows(T_a_b: gtsam.Pose3, rows_b: np.ndarray) -> np.ndarray:
+    """``T_a_b * T_b_i`` for every [x y z qx qy qz qw] row of ``rows_b`` (vectorized; quaternions renormalized,
+    qw >= 0): one Pose3 per row costs seconds at tens of thousands of poses."""
+    rows_b = np.asarray(rows_b, dtype=float).reshape(-1, 7)
+    t = rows_b[:, :3] @ T_a_b.rotation().matrix().T + T_a_b.translation()
+    q_b = rows_b[:, 3:] / np.linalg.norm(rows_b[:, 3:], axis=1, keepdims=True)
+    qa = T_a_b.rotation().toQuaternion()
+    a_v, a_w = np.array([qa.x(), qa.y(), qa.z()]), qa.w()
+    b_v, b_w = q_b[:, :3], q_b[:, 3:]
+    q = np.hstack([a_w * b_v + b_w * a_v + np.cross(a_v, b_v), a_w * b_w - b_v @ a_v[:, None]])  # Hamilton
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    return np.hstack([t, q])
+
+
 def pose_rows(values: gtsam.Values) -> tuple[list[int], np.ndarray]:
     """Keys and (N, 7) [x y z qx qy qz qw] rows of every Pose3 in ``values``, in key order (vectorized)."""
     keys = [int(k) for k in values.keys()]

@@ -24,6 +24,7 @@ import numpy as np
 
 from factors.builders import (
     between_record,
+    compose_rows,
     msg_from_pose3,
     pose3_from_msg,
     pose_rows,
@@ -805,21 +806,27 @@ class Backend:
     # -- refinement ---------------------------------------------------------------------------------------
 
     def guesses(self, estimate: gtsam.Values) -> gtsam.Values:
-        """The front-ends' own keyframe poses, each robot's moved rigidly onto the estimate at its first keyframe.
+        """:meth:`guess_rows` as Values."""
+        return arrays_to_values(*self.guess_rows(estimate))
+
+    def guess_rows(self, estimate: gtsam.Values) -> tuple[list[int], np.ndarray]:
+        """The front-ends' own keyframe poses, each robot's moved rigidly onto the estimate at its first keyframe:
+        keys and [x y z qx qy qz qw] rows.
 
         A later robot's ``T_world_cam`` is in its own world frame, and even the first robot's map may have moved
-        off its guesses: what a multi-start needs from them is their shape, in the estimate's frame.
+        off its guesses: what a multi-start needs from them is their shape, in the estimate's frame. Vectorized:
+        a Pose3 per keyframe cost the graph node 0.25-0.5 s at 24,000 poses, in every request for a multi-start.
         """
-        out = gtsam.Values()
-        align: dict[str, gtsam.Pose3] = {}
-        for kf in self.keyframes.values():  # in arrival order: a robot's first keyframe comes first
-            if not estimate.exists(kf.key):
-                continue
-            T_guess = pose3_from_msg(kf.T_world_cam)
-            if kf.robot not in align:
-                align[kf.robot] = estimate.atPose3(kf.key).compose(T_guess.inverse())
-            out.insert(kf.key, align[kf.robot].compose(T_guess))
-        return out
+        kfs = [kf for kf in self.keyframes.values() if estimate.exists(kf.key)]  # arrival order: first ones first
+        rows = np.array([[*kf.T_world_cam.t, *kf.T_world_cam.q] for kf in kfs], dtype=float).reshape(-1, 7)
+        robots = np.array([kf.robot for kf in kfs], dtype=object)
+        out = np.empty_like(rows)
+        for robot in dict.fromkeys(robots):
+            mine = np.flatnonzero(robots == robot)
+            first = int(mine[0])
+            T_world_guess = estimate.atPose3(kfs[first].key).compose(pose3_from_msg(kfs[first].T_world_cam).inverse())
+            out[mine] = compose_rows(T_world_guess, rows[mine])
+        return [kf.key for kf in kfs], out
 
     def _start_refinement(self, initialization: Initialization | None = None) -> None:
         rc = self.cfg.refinement
@@ -829,7 +836,7 @@ class Backend:
         check = self._check_request()
         if check is None:
             estimate = self.core.estimate()
-            guesses = self.guesses(estimate) if init in (Initialization.BEST, Initialization.GUESS) else None
+            guesses = self.guess_rows(estimate) if init in (Initialization.BEST, Initialization.GUESS) else None
             self._worker.submit(self.core.measured_records(), estimate, init, guesses=guesses)
         else:
             base, candidates, accepted, proposed, self._check_ids = check

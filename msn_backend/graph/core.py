@@ -322,9 +322,13 @@ class GraphCore:
         seed = self._estimate_with({}) if values is None else values
         ordered = list(self._records.values())
         graph = self._graph_of(ordered)
-        used = gtsam.Values()
-        for k in sorted({k for r in ordered for k in r.keys}):
-            used.insert(k, seed.atPose3(k))
+        keys = {k for r in ordered for k in r.keys}
+        if seed.size() == len(keys) and all(seed.exists(k) for k in keys):
+            used = seed  # the usual case: a key per pose the graph has (a copy cost 0.14-0.4 s at 24,000 poses)
+        else:
+            used = gtsam.Values()
+            for k in sorted(keys):
+                used.insert(k, seed.atPose3(k))
         last = gtsam.KeyGroupMap()
         for k in self._recent:
             if used.exists(k):

@@ -534,7 +534,7 @@ class RefinementWorker:
         accepted: list[bool] = (),
         proposed: list[bool] = (),
         check: tuple[float, float, float, float] = (1.0, 22.46, 50.0, 120.0),
-        guesses: gtsam.Values | None = None,
+        guesses: tuple[list[int], np.ndarray] | None = None,
     ) -> int:
         """A solve of ``records``; with ``candidates`` (loops), the consistency check over them instead, with
         ``check`` = (DCS phi, limit, fence, budget) of :func:`msn_backend.loops.consistency.check`."""
@@ -543,7 +543,7 @@ class RefinementWorker:
         if not self._proc.is_alive():
             raise RuntimeError(f"refinement worker died (exit code {self._proc.exitcode})")
         keys, poses = pose_rows(initial)
-        guess_keys, guess_poses = pose_rows(guesses) if guesses is not None else ([], np.zeros((0, 7)))
+        guess_keys, guess_poses = guesses if guesses is not None else ([], np.zeros((0, 7)))
         req = RefineRequest(
             request_id=self._next_id,
             records=records,

@@ -91,6 +91,20 @@ def test_vectorized_pose_rows_match_gtsam():
         np.testing.assert_allclose(rows[i], ref, atol=1e-9)
 
 
+def test_vectorized_compose_rows_match_gtsam():
+    from factors.builders import array_from_pose3, compose_rows, pose3_from_array
+
+    T_a_b = random_pose()
+    rows_b = np.array([array_from_pose3(random_pose()) for _ in range(200)])
+    rows_b[::2, 3:] *= -1.7  # q and -q, unnormalized: the same rotation
+    out = compose_rows(T_a_b, rows_b)
+    for row_b, row in zip(rows_b, out, strict=True):
+        q = row_b[3:] / np.linalg.norm(row_b[3:])
+        expected = T_a_b.compose(pose3_from_array(np.concatenate([row_b[:3], q])))
+        assert pose3_from_array(row).equals(expected, 1e-9)
+        assert row[6] >= 0 and abs(np.linalg.norm(row[3:]) - 1) < 1e-12
+
+
 def test_vectorized_key_split_matches_gtsam():
     keys = KeyScheme(["alpha", "beta"])
     ks = [keys.pose("alpha", 0), keys.pose("beta", 2**40 + 3), keys.submap("beta", 7)]

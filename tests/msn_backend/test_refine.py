@@ -174,3 +174,38 @@ def test_the_summary_says_how_long_the_chores_beside_the_updates_blocked(cfg):
     assert chores["refinement_request"]["count"] >= 1 and chores["refinement_reply"]["count"] >= 1
     for c in chores.values():
         assert 0 < c["max_ms"] <= 1e3 * c["total_s"] + 1e-9
+
+
+def test_the_guess_start_is_each_robots_own_poses_moved_onto_the_estimate(cfg):
+    """The vectorized rows are, keyframe by keyframe, what one Pose3 each gives: a robot's ``T_world_cam``
+    moved by the rigid motion that takes its first keyframe onto the estimate (each robot has its own world)."""
+    from benchmarks.load import robot_steps
+    from factors.builders import pose3_from_array, pose3_from_msg
+
+    cfg.refinement.enabled = False
+    backend = Backend.create(cfg, None, workers=False)
+
+    def stamper(robot: str):
+        seqs = iter(range(10**6))
+        return lambda cls, **f: cls(robot=robot, source=f"load-{robot}", seq=next(seqs), **f)
+
+    robots = {"a": robot_steps(1, stamper("a")), "b": robot_steps(2, stamper("b"))}
+    for _ in range(115):  # past the first lap: loops join the two ends of each robot's lap
+        for steps in robots.values():
+            for m in next(steps):
+                backend.submit(m)
+        backend.commit()
+    estimate = backend.core.estimate()
+    keys, rows = backend.guess_rows(estimate)
+    assert len(keys) == 230 and rows.shape == (230, 7)
+    row_of = dict(zip(keys, rows, strict=True))
+    for robot in robots:
+        mine = [kf for kf in backend.keyframes.values() if kf.robot == robot]
+        T_first = estimate.atPose3(mine[0].key)
+        T_world_guess = T_first.compose(pose3_from_msg(mine[0].T_world_cam).inverse())
+        assert pose3_from_array(row_of[mine[0].key]).equals(T_first, 1e-9)
+        for kf in mine:
+            expected = T_world_guess.compose(pose3_from_msg(kf.T_world_cam))
+            assert pose3_from_array(row_of[kf.key]).equals(expected, 1e-9), kf.id
+    assert backend.guesses(estimate).size() == 230
+    backend.close()
