@@ -1135,15 +1135,18 @@ class Backend:
 
     def settle(self) -> None:
         """Back-substitute now what later updates would (the service does it while front-ends are busy)."""
-        self.core.settle()
+        with self.stats.chore("back_substitution"):
+            self.core.settle()
 
     def moved(self) -> Changes:
         """What changed in the estimate since the last call: keys moved and keys new, at which version."""
-        return self.core.changes()
+        with self.stats.chore("moved"):
+            return self.core.changes()
 
     def estimates(self, version: int, keys: list[int]) -> list[outputs.Outgoing]:
         """The PoseUpdates and SubmapAnchors of ``keys`` at ``version``, per robot, ready to publish."""
-        return outputs.estimates(self.core, self.keys, self.submap_anchors, version, keys)
+        with self.stats.chore("estimates"):
+            return outputs.estimates(self.core, self.keys, self.submap_anchors, version, keys)
 
     def refuse_undecodable(self, message: str, robot: str, field: str) -> None:
         """A sample that never became a message (it did not decode, or it is on the wrong key): counted and said."""

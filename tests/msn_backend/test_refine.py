@@ -158,7 +158,8 @@ def test_the_worker_yields_the_cpu_to_the_graph_node(cfg):
 
 
 def test_the_summary_says_how_long_the_chores_beside_the_updates_blocked(cfg):
-    """Requests to the worker and its replies are timed where the graph node does them (housekeeping)."""
+    """Requests to the worker and its replies are timed where the graph node does them (housekeeping), and so is
+    the rest of its work beside the updates."""
     cfg.loops.trust_frontend_loops = True
     backend = Backend.create(cfg, None)
     try:
@@ -168,10 +169,14 @@ def test_the_summary_says_how_long_the_chores_beside_the_updates_blocked(cfg):
         while backend._worker.busy:
             time.sleep(0.05)
             backend.housekeeping()
+        backend.settle()  # what the service does beside the updates: back-substitution, publishing what moved
+        changes = backend.moved()
+        backend.estimates(changes.version, changes.moved + changes.new)
         chores = backend.summary()["chores"]
     finally:
         backend.close()
     assert chores["refinement_request"]["count"] >= 1 and chores["refinement_reply"]["count"] >= 1
+    assert {"back_substitution", "moved", "estimates"} <= set(chores), chores
     for c in chores.values():
         assert 0 < c["max_ms"] <= 1e3 * c["total_s"] + 1e-9
 
