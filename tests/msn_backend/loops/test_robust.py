@@ -293,7 +293,8 @@ def test_a_graph_whose_covariances_are_all_too_confident_keeps_every_loop_and_en
     robust.write_g2o(robust.with_edges(graph, confident), path)
     result = pgo.run(path, cfg, run_dir=tmp_path / "run", baseline=False, best_known=50.0 * 517.925332)
     assert result["loops_kept"] == result["loops_in_file"] == 173
-    assert result["best_error_ratio"] <= 1.001
+    # Once (of ~30 runs, in a full suite) this ended at 1.0877 with every loop kept; the whole result says why.
+    assert result["best_error_ratio"] <= 1.001, result
     resumed = Backend.resume(tmp_path / "run", workers=False)  # the journal replays the scaled decisions
     try:
         assert resumed.loops.noise_scale > 2.0
