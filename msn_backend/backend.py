@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gtsam
+import msgspec
 import numpy as np
 
 from factors.builders import (
@@ -30,7 +31,7 @@ from factors.builders import (
     pose_rows,
 )
 from factors.keys import POSE_CHR, SUBMAP_CHR, KeyScheme
-from factors.records import FactorKind, FactorRecord, Origin
+from factors.records import FactorKind, FactorRecord, Origin, RobustKernelKind
 from msn_backend import schema
 from msn_backend.config import Config, Initialization
 from msn_backend.errors import InputRejected
@@ -67,6 +68,7 @@ from msn_backend.storage.journal import (
     MessageEntry,
     RefinementEntry,
     RefusalEntry,
+    RekernelEntry,
 )
 from msn_backend.storage.recorder import SessionRecorder
 from msn_backend.storage.session import KeyframeInfo, LoopAudit, SessionDir, Snapshot
@@ -74,6 +76,8 @@ from msn_backend.storage.session import KeyframeInfo, LoopAudit, SessionDir, Sna
 log = logging.getLogger(__name__)
 
 
+KERNEL_TOLERANCE = 0.1
+"""An accepted loop's kernel parameter this far (relative) from today's noise scale's gets a new record at close."""
 UNKNOWN_KEYFRAME_WAIT_S = 30.0
 """How long a message that refers to a keyframe the graph lacks is refused unacknowledged (re-sent by its
 front-end) before it is refused for good."""
@@ -271,6 +275,8 @@ class Backend:
                     self.commit()
                 elif isinstance(entry, RefinementEntry):
                     self._apply_refinement(entry)
+                elif isinstance(entry, RekernelEntry):
+                    self._apply_rekernel(entry)
                 elif isinstance(entry, RefusalEntry):
                     self.stats.rejected += 1
                     self._apply_refusal(entry)
@@ -310,6 +316,7 @@ class Backend:
                 log.error("refinement worker failed: %s", exc)
             worker.kill()
         if final:
+            self._rekernel_loops()
             self._final_refinement()
             version = self.core.version
             self._final_check()
@@ -524,8 +531,8 @@ class Backend:
         self._report_loops([lp for lp in decided if lp.status in (LoopStatus.REJECTED, LoopStatus.HELD)])
         return accepted
 
-    def _loop_record(self, lp: Loop) -> FactorRecord:
-        """The loop's factor as sent (its direction, the configured kernel)."""
+    def _loop_record(self, lp: Loop, kernel_param: float | None = None) -> FactorRecord:
+        """The loop's factor as sent (its direction, the configured kernel, at today's noise scale unless given)."""
         g = self.cfg.graph
         return between_record(
             lp.record_id,
@@ -535,8 +542,57 @@ class Backend:
             msg_from_pose3(lp.T_from_to),
             lp.covariance,
             g.loop_kernel,
-            self._loop_kernel_param(),
+            self._loop_kernel_param() if kernel_param is None else kernel_param,
             lp.origin,
+        )
+
+    def _rekernel_loops(self) -> None:
+        """Give the accepted loops whose kernel was set at a noise scale far from today's the kernel of today's.
+
+        A loop's kernel is fixed when it enters the graph, at the noise scale measured then. The scale moves
+        with the estimate the loops are gated against, and where the covariances are all too confident a loop
+        that got in while it read 1 keeps a kernel a seventh of its residuals: on smallGrid3D with every
+        covariance divided by 50, twenty such loops left the session at 1.05 times the file's optimum. The
+        final refinement then solves, and the session ends at, the objective of one scale.
+        """
+        if self.cfg.graph.loop_kernel is RobustKernelKind.NONE:
+            return
+        param = self._loop_kernel_param()
+        stale = []
+        for lp in self.loops.loops:
+            record = self.core.record(lp.record_id) if lp.status is LoopStatus.ACCEPTED else None
+            if record is not None and abs(record.kernel_param - param) > KERNEL_TOLERANCE * param:
+                stale.append(lp.loop_id)
+        if not stale:
+            return
+        entry = RekernelEntry(stale, param)
+        if self.recorder.recording:
+            self.recorder.append(entry)
+        self._apply_rekernel(entry)
+
+    def _apply_rekernel(self, entry: RekernelEntry) -> None:
+        """Replace the entry's loops' records by ones with its kernel parameter (live and on replay)."""
+        loops = [self.loops.loops[i] for i in entry.loop_ids]
+        remove = [lp.record_id for lp in loops]
+        ids = [self.assembler.take_id() for _ in loops]
+        added = [
+            msgspec.structs.replace(self._loop_record(lp, entry.kernel_param), id=rid)
+            for lp, rid in zip(loops, ids, strict=True)
+        ]
+        try:
+            result = self.core.update(added, remove=remove)
+        except GraphCoreError as exc:  # the core is as it was: the loops keep their records (so does a replay)
+            log.error("the loops' new kernels failed: %s", exc)
+            return
+        for lp, rid in zip(loops, ids, strict=True):
+            lp.record_id = rid
+        self._emit_recoveries(result)
+        self.emit(
+            EventKind.REFINEMENT,
+            f"{len(loops)} loops given the kernel of the noise scale {self.loops.noise_scale:.3g}"
+            f" (parameter {entry.kernel_param:.3g})",
+            loops=len(loops),
+            kernel_param=entry.kernel_param,
         )
 
     def _loop_kernel_param(self) -> float:

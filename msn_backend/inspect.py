@@ -23,7 +23,14 @@ from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.config import load_config
 from msn_backend.graph.refine import arrays_to_values
-from msn_backend.storage.journal import CommitEntry, JournalContents, MessageEntry, RefinementEntry, read_journal
+from msn_backend.storage.journal import (
+    CommitEntry,
+    JournalContents,
+    MessageEntry,
+    RefinementEntry,
+    RekernelEntry,
+    read_journal,
+)
 from msn_backend.storage.session import CONFIG, SUMMARY, SessionDir, Snapshot
 
 DEFAULT_WORST = 10
@@ -559,6 +566,8 @@ def error_history(run_dir: str | Path, max_points: int = 300) -> list[HistoryPoi
         elif isinstance(entry, RefinementEntry):
             backend._apply_refinement(entry)
             sample(n, refinement=True)
+        elif isinstance(entry, RekernelEntry):
+            backend._apply_rekernel(entry)
     backend.commit()
     if not out or out[-1].commit != n:
         sample(n)

@@ -131,6 +131,10 @@ class GraphCore:
         """Active records in insertion order."""
         return list(self._records.values())
 
+    def record(self, record_id: int) -> FactorRecord | None:
+        """The active record of that id (None: removed, or never added)."""
+        return self._records.get(record_id)
+
     def has_key(self, key: int) -> bool:
         return self._isam.valueExists(key)
 

@@ -67,6 +67,14 @@ class RefinementEntry(msgspec.Struct, tag="refine"):
     """The check's outlier threshold on residual d2."""
 
 
+class RekernelEntry(msgspec.Struct, tag="rekernel"):
+    """Accepted loops whose kernel was set at a noise scale far from the session's got new records (new ids, in
+    this order) with the kernel parameter of today's scale."""
+
+    loop_ids: list[int]
+    kernel_param: float
+
+
 class RefusalEntry(msgspec.Struct, tag="refused"):
     """An inbound message refused for good: its seq counts as handled (the ack covers it) and a re-send of the
     same bytes is a duplicate, also after a resume. The message itself is not kept."""
@@ -83,7 +91,7 @@ class RefusalEntry(msgspec.Struct, tag="refused"):
     """A refused Keyframe's id: what later refers to it is refused too."""
 
 
-Entry = MessageEntry | CommitEntry | RefinementEntry | RefusalEntry
+Entry = MessageEntry | CommitEntry | RefinementEntry | RekernelEntry | RefusalEntry
 _ENC = msgspec.msgpack.Encoder()
 _DEC = msgspec.msgpack.Decoder(Entry)
 

@@ -303,6 +303,61 @@ def test_a_graph_whose_covariances_are_all_too_confident_keeps_every_loop_and_en
         resumed.close()
 
 
+def test_loops_that_entered_with_the_kernel_of_another_noise_scale_get_the_sessions_at_close(
+    cfg, tmp_path, monkeypatch
+):
+    """The too-confident smallGrid3D (above) with the loops that enter during the stream given the kernel of
+    noise scale 1, as a loop gets in while the variance factor reads 1 (its shape test is a yes or no on an
+    estimate that moves): a kernel at a seventh of their residuals, whose Huber optimum is not the file's
+    (1.0088 times its error here). The session still ends at the file's optimum, and the journal replays the
+    new kernels: the same records, the same estimate."""
+    import dataclasses
+
+    from benchmarks.pgo import encoded_stream, feed, file_error, file_factors
+    from frontends.posegraph import read_pose_graph
+    from msn_backend.storage.journal import RekernelEntry, read_journal
+
+    graph = read_pose_graph(data_file("posegraphs/smallGrid3D/smallGrid3D.g2o"))
+    confident = robust.with_edges(graph, [dataclasses.replace(e, covariance=e.covariance / 50.0) for e in graph.edges])
+    path = tmp_path / "confident.g2o"
+    robust.write_g2o(confident, path)
+    unscaled = cfg.graph.loop_kernel_param
+    streaming = True
+    kernel_param = Backend._loop_kernel_param
+    monkeypatch.setattr(Backend, "_loop_kernel_param", lambda self: unscaled if streaming else kernel_param(self))
+
+    backend = Backend.create(cfg, tmp_path / "run", workers=False)
+    feed(backend, encoded_stream(path, cfg))
+    stale = [r.id for r in backend.core.records if r.kind is FactorKind.LOOP]
+    assert stale and all(backend.core.record(i).kernel_param == unscaled for i in stale)
+    stale_loops = sorted(lp.loop_id for lp in backend.loops.loops if lp.record_id in stale)
+    streaming = False
+    backend.close()
+    kernels = {r.id: r.kernel_param for r in backend.core.records if r.kind is FactorKind.LOOP}
+    assert len(kernels) == 173 and not set(stale) & set(kernels)
+    assert min(kernels.values()) > 2.0 * unscaled  # the noise scale is about 50
+    robot = backend.keys.robots[0]
+    factors = file_factors(confident, lambda i: backend.keys.pose(robot, i))
+    assert file_error(factors, confident, backend.core.estimate()) <= 1.001 * 50.0 * 517.925332
+
+    entries = read_journal(tmp_path / "run" / "journal.msnj").entries
+    (at,) = [i for i, e in enumerate(entries) if isinstance(e, RekernelEntry)]
+    assert sorted(entries[at].loop_ids) == stale_loops
+
+    def progress(done: int, total: int) -> None:  # the replay's stream as the live one was, its close as it was
+        nonlocal streaming
+        streaming = done <= at
+
+    streaming = True
+    resumed = Backend.resume(tmp_path / "run", workers=False, progress=progress)
+    try:
+        assert {r.id: r.kernel_param for r in resumed.core.records if r.kind is FactorKind.LOOP} == kernels
+        live, replayed = backend.core.estimate(), resumed.core.estimate()
+        assert max(np.abs(live.atPose3(k).localCoordinates(replayed.atPose3(k))).max() for k in live.keys()) < 1e-9
+    finally:
+        resumed.close()
+
+
 def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
     """CSAIL with the Vertigo benchmark's 100 local false loops (two poses 2-20 apart said to coincide), its
     covariances overstated a hundredfold: such a loop, tried alone, bends the map a little and lowers the check's
