@@ -63,6 +63,7 @@ from msn_backend.schema import (
 )
 from msn_backend.storage.journal import (
     CommitEntry,
+    Entry,
     Journal,
     JournalContents,
     MessageEntry,
@@ -252,8 +253,9 @@ class Backend:
         backend.replay(contents, progress)
         return backend
 
-    def replay(self, contents: JournalContents, progress=None) -> None:
-        """Apply journaled entries in order, without journaling them again."""
+    def replay(self, contents: JournalContents, progress=None, after: Callable[[Entry], None] | None = None) -> None:
+        """Apply journaled entries in order, without journaling them again; ``after(entry)`` once each is applied
+        (an offline reader of the session's history samples the graph there)."""
         if contents.torn is not None:
             t = contents.torn
             self.emit(
@@ -280,6 +282,8 @@ class Backend:
                 elif isinstance(entry, RefusalEntry):
                     self.stats.rejected += 1
                     self._apply_refusal(entry)
+                if after is not None:
+                    after(entry)
         finally:
             self._replaying = False
         self.recorder.entries = len(contents.entries)

@@ -23,14 +23,7 @@ from msn_backend import schema
 from msn_backend.backend import Backend
 from msn_backend.config import load_config
 from msn_backend.graph.refine import arrays_to_values
-from msn_backend.storage.journal import (
-    CommitEntry,
-    JournalContents,
-    MessageEntry,
-    RefinementEntry,
-    RekernelEntry,
-    read_journal,
-)
+from msn_backend.storage.journal import CommitEntry, JournalContents, MessageEntry, RefinementEntry, read_journal
 from msn_backend.storage.session import CONFIG, SUMMARY, SessionDir, Snapshot
 
 DEFAULT_WORST = 10
@@ -546,31 +539,27 @@ def error_history(run_dir: str | Path, max_points: int = 300) -> list[HistoryPoi
     commits = sum(isinstance(e, CommitEntry) for e in contents.entries)
     every = max(1, commits // max(1, max_points))
     backend = Backend(load_config(session.path / CONFIG), None, None, workers=False)
-    backend._replaying = True  # the same loop as Backend.replay, sampling the error as it goes
     out: list[HistoryPoint] = []
+    n = 0
 
-    def sample(n: int, refinement: bool = False) -> None:
+    def sample(refinement: bool = False) -> None:
         core = backend.core
         err = core.measured_error() if core.records else 0.0
         out.append(HistoryPoint(n, core.version, float(err), len(core.records), len(core.keys()), refinement))
 
-    n = 0
-    for entry in contents.entries:
-        if isinstance(entry, MessageEntry):
-            backend.submit(schema.decode(entry.data, entry.message_type), raw=entry.data)
-        elif isinstance(entry, CommitEntry):
-            backend.commit()
+    def after(entry) -> None:
+        nonlocal n
+        if isinstance(entry, CommitEntry):
             n += 1
             if n % every == 0:
-                sample(n)
+                sample()
         elif isinstance(entry, RefinementEntry):
-            backend._apply_refinement(entry)
-            sample(n, refinement=True)
-        elif isinstance(entry, RekernelEntry):
-            backend._apply_rekernel(entry)
-    backend.commit()
+            sample(refinement=True)
+
+    # Backend.replay itself, so that the history is the graph a resume builds (refusals and quarantines too).
+    backend.replay(contents, after=after)
     if not out or out[-1].commit != n:
-        sample(n)
+        sample()
     return out
 
 

@@ -11,6 +11,7 @@ from factors.records import FactorKind
 from msn_backend import backend as backend_module
 from msn_backend import schema
 from msn_backend.backend import Backend, InputRejected, SubmitStatus
+from msn_backend.inspect import error_history
 from msn_backend.schema import EventKind, Keyframe, Pose, RelativeKind, RelativePose
 from tests.conftest import data_file
 
@@ -435,6 +436,7 @@ def test_a_record_the_graph_cannot_take_is_quarantined_live_and_on_replay(cfg, t
     assert {r.id for r in resumed.core.records} == live
     np.testing.assert_allclose(pose_rows(resumed.core.estimate())[1], poses, atol=1e-9)
     assert resumed.summary()["quarantined"] == 1
+    assert error_history(run)[-1].factors == len(live)  # the history offline is the same replay
     resumed.close()
 
 
