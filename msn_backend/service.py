@@ -81,8 +81,9 @@ class GraphNode:
         self._acked: dict[str, int] = {}
         self._published_version = 0  # graph version of the last full PoseUpdate (after --resume: all poses once)
         self._fresh: tuple[int, set[int]] = (0, set())  # (version, keys) of the last new-poses publish
-        self._moved_at = 0.0  # when what moved was last published
-        self._housekept_at = 0.0  # when the backend's housekeeping last ran
+        # When what moved was last published, and when the backend's housekeeping last ran: from the start, not
+        # from 0, which made them overdue at once on a machine up for longer than moved_poses_max_delay_s.
+        self._moved_at = self._housekept_at = time.monotonic()
         self._frozen_at = -GC_FREEZE_EVERY_UPDATES  # the graph version at the last gc.freeze()
         self._stash: list = []  # samples taken while deciding whether to do the chores
         self._held_since: float | None = None  # when uncommitted measurements began to wait for a keyframe
