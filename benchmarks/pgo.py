@@ -28,7 +28,7 @@ Progress = Callable[[int, int], None]
 
 def encoded_stream(path: Path, cfg: Config) -> list[list[tuple[str, bytes]]]:
     """The file as the robot would send it: per new pose, (type, MessagePack bytes) of each message."""
-    graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    graph = read_pose_graph(path, cfg.graph.planar_lift_scale)
     return [[(type(m).__name__, schema.encode(m)) for m in batch] for batch in stream(graph)]
 
 
@@ -261,7 +261,7 @@ def run(
     records = backend.core.measured_records()  # the objective of final_error: no damping priors
     estimate = backend.core.estimate()
     final_error = backend.core.measured_error(estimate)
-    graph = read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    graph = read_pose_graph(path, cfg.graph.planar_lift_scale)
     odo = odometry_values(graph, key_of)
     rc = cfg.refinement
     # Every start the backend's multi-start has, the file's vertices as the front-end's guesses; "odometry" is
@@ -327,7 +327,7 @@ def run(
     if clean is not None:
         from benchmarks.robust import Scorer
 
-        scorer = Scorer(read_pose_graph(clean, cfg.graph.planar_lift_sigma), lambda i: backend.keys.pose(robot, i))
+        scorer = Scorer(read_pose_graph(clean, cfg.graph.planar_lift_scale), lambda i: backend.keys.pose(robot, i))
         s = scorer(estimate)
         out.update(
             clean_dataset=Path(clean).name,

@@ -277,7 +277,7 @@ def run(
 ) -> dict:
     """``write``: also save the spoiled graph there as g2o (``bench pgo FILE --clean ORIGINAL`` scores it)."""
     path = Path(path)
-    clean = read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    clean = read_pose_graph(path, cfg.graph.planar_lift_scale)
     false_edges = spoil(clean, kind, count, seed)
     spoiled = with_edges(clean, clean.edges + false_edges)
     if reverse:  # every loop written newer -> older (g2o files write older -> newer)

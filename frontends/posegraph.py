@@ -3,10 +3,10 @@
 Supported lines: ``VERTEX_SE3:QUAT``, ``EDGE_SE3:QUAT`` (g2o 3D); ``VERTEX_SE2``, ``EDGE_SE2`` (g2o 2D);
 ``VERTEX2``, ``EDGE2``, ``VERTEX3``, ``EDGE3`` (TORO). ``FIX`` lines and TORO's ``EQUIV`` lines (which poses are
 the same place: an annotation, as in GTSAM's ``w10000.graph``, whose loops are edges too) are ignored, as GTSAM's
-readers ignore them. 2D graphs are lifted to
-planar 3D: Pose2 ``(x, y, theta)`` becomes a Pose3 rotated about z, with tight sigmas on the out-of-plane
-dimensions. Information matrices follow ``gtsam.readG2o``: g2o ``[trans, rot]`` is permuted to GTSAM's
-``[rot, trans]``; TORO ``EDGE3`` information is taken in GTSAM order as GTSAM's reader does.
+readers ignore them. 2D graphs are lifted to planar 3D: Pose2 ``(x, y, theta)`` becomes a Pose3 rotated about z,
+with out-of-plane sigmas that follow each edge's in-plane ones (:func:`_lift_planar_cov`). Information matrices
+follow ``gtsam.readG2o``: g2o ``[trans, rot]`` is permuted to GTSAM's ``[rot, trans]``; TORO ``EDGE3`` information
+is taken in GTSAM order as GTSAM's reader does.
 
 :func:`stream` orders poses so that each new pose arrives with the edge that links it to the poses already
 sent (its odometry) and every other edge arrives as a loop closure once both of its poses exist; files
@@ -109,9 +109,17 @@ def _planar_pose(x: float, y: float, theta: float) -> Pose:
     return Pose(t=[x, y, 0.0], q=_quat_xyzw(0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2)))
 
 
-def _lift_planar_cov(cov_xyt: np.ndarray, sigma: float) -> np.ndarray:
-    """3x3 covariance in Pose2 order [x, y, theta] -> 6x6 Pose3 [rx ry rz tx ty tz]."""
-    cov = np.diag([sigma**2] * 6)
+def _lift_planar_cov(cov_xyt: np.ndarray, scale: float) -> np.ndarray:
+    """3x3 covariance in Pose2 order [x, y, theta] -> 6x6 Pose3 [rx ry rz tx ty tz].
+
+    Roll and pitch get the edge's heading sigma, z its smaller position sigma, each times ``scale``. Planar
+    measurements between planar poses leave the out-of-plane block of the problem independent of the in-plane
+    one (a roll or pitch moves only z, and z moves no planar residual), so these sigmas change no planar
+    estimate, only how well conditioned the factorization is. A fixed 1e-4 beside loose in-plane sigmas made
+    iSAM2's Cholesky fail: 448 recoveries while KITTI 05 streamed, and GTSAM's w20000 did not stream at all.
+    """
+    var_rot, var_trans = float(cov_xyt[2, 2]), float(min(cov_xyt[0, 0], cov_xyt[1, 1]))
+    cov = np.diag([scale**2 * var_rot] * 2 + [0.0] * 3 + [scale**2 * var_trans])
     idx = [3, 4, 2]  # x -> tx, y -> ty, theta -> rz
     cov[np.ix_(idx, idx)] = cov_xyt
     return cov
@@ -137,7 +145,7 @@ def _ids(tokens: list[str], n: int) -> list[int]:
     return ids
 
 
-def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGraph:
+def read_pose_graph(path: str | Path, planar_lift_scale: float = 1.0) -> PoseGraph:
     path = Path(path)
     if not path.is_file():
         raise PoseGraphError(f"{path}: file not found")
@@ -150,7 +158,7 @@ def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGr
                 continue
             tag, rest = tokens[0], tokens[1:]
             try:
-                _parse_line(graph, tag, rest, lineno, planar_lift_sigma, kinds)
+                _parse_line(graph, tag, rest, lineno, planar_lift_scale, kinds)
             except BadEdge as exc:  # one bad measurement: that edge is refused, the rest of the file streams
                 graph.skipped.append(f"{path}:{lineno}: {tag}: {exc}; edge skipped")
                 log.warning("%s", graph.skipped[-1])
@@ -173,7 +181,7 @@ def read_pose_graph(path: str | Path, planar_lift_sigma: float = 1e-4) -> PoseGr
     return graph
 
 
-def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma: float, kinds: set[str]) -> None:
+def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, lift: float, kinds: set[str]) -> None:
     if tag == "VERTEX_SE3:QUAT":
         (i,) = _ids(rest, 1)
         x, y, z, qx, qy, qz, qw = _floats(rest[1:], 7, "pose")
@@ -215,7 +223,7 @@ def _parse_line(graph: PoseGraph, tag: str, rest: list[str], lineno: int, sigma:
         else:  # TORO: I11 I12 I22 I33 I13 I23
             i11, i12, i22, i33, i13, i23 = v[3:]
             cov = _covariance(np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]]))
-        cov = _lift_planar_cov(cov, sigma)
+        cov = _lift_planar_cov(cov, lift)
         _add_edge(graph, Edge(i, j, _planar_pose(*v[0:3]), cov, lineno))
         kinds.add("2d")
     elif tag == "FIX":

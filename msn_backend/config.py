@@ -87,7 +87,11 @@ class GraphConfig:
     )
     damping_sigma: float = doc(1e3, "Sigma of the damping prior added near a key after an indeterminant system.")
     change_tolerance: float = doc(1e-6, "A key counts as changed (and is published) when it moved more than this.")
-    planar_lift_sigma: float = doc(1e-4, "Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.")
+    planar_lift_scale: float = doc(
+        1.0,
+        "2D pose graphs lifted to 3D: out-of-plane sigmas relative to each edge's in-plane ones (roll, pitch: its"
+        " heading sigma; z: its smaller position sigma). They change no planar estimate, only the conditioning.",
+    )
 
 
 @dataclass

@@ -30,8 +30,8 @@ graph:
   damping_sigma: 1000.0
   # A key counts as changed (and is published) when it moved more than this.
   change_tolerance: 1.0e-06
-  # Sigma of out-of-plane dims when 2D pose graphs are lifted to 3D.
-  planar_lift_sigma: 0.0001
+  # 2D pose graphs lifted to 3D: out-of-plane sigmas relative to each edge's in-plane ones (roll, pitch: its heading sigma; z: its smaller position sigma). They change no planar estimate, only the conditioning.
+  planar_lift_scale: 1.0
 # Local-to-global batch refinement.
 refinement:
   # Run batch refinement of the whole graph in a worker process.

@@ -111,7 +111,8 @@ def isotropic_chordal(records: list[FactorRecord]) -> gtsam.Values:
     """Chordal initialization of the records' geometry alone, every factor weighted alike.
 
     ``InitializePose3`` weighs each rotation by its information and throws on graphs where that is close to
-    singular: on every 2D graph lifted to 3D (sigma 1e-4 out of the plane) and on the indoor graph of issue 20.
+    singular: on 2D graphs lifted to 3D with a fixed 1e-4 sigma out of the plane (the lift's sigmas now follow the
+    in-plane ones), and on the indoor graph of issue 20.
     Unit weights still make a good start: on MIT, LM from it ends at 20.60 where the estimate, the file's
     vertices, the odometry and LAGO all end at 385.12.
     """

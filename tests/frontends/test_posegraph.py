@@ -164,3 +164,28 @@ def test_disconnected_graph(tmp_path):
     p.write_text("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 5 6 1 0 0 1 0 0 1 0 1\n")
     with pytest.raises(PoseGraphError, match="not connected"):
         plan(read_pose_graph(p))
+
+
+def test_a_planar_graph_is_lifted_with_out_of_plane_sigmas_that_change_no_planar_estimate():
+    """Roll, pitch and z follow each edge's in-plane sigmas (conditioning), and being independent of the planar
+    block they leave the planar optimum where it is, whatever their scale."""
+    path = data_file("posegraphs/CSAIL/csail.g2o")
+    solutions = []
+    for scale in (1.0, 1e-2):
+        graph = read_pose_graph(path, planar_lift_scale=scale)
+        e = graph.edges[0]
+        var = np.diag(e.covariance)
+        assert var[0] == var[1] == pytest.approx(scale**2 * var[2])  # roll, pitch: the heading's
+        assert var[5] == pytest.approx(scale**2 * min(var[3], var[4]))  # z: the smaller position sigma's
+        factors = gtsam.NonlinearFactorGraph()
+        start = gtsam.Values()
+        factors.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        start.insert(0, gtsam.Pose3())
+        for e in graph.edges:
+            T = pose3_from_msg(e.T_i_j)
+            factors.add(gtsam.BetweenFactorPose3(e.i, e.j, T, gtsam.noiseModel.Gaussian.Covariance(e.covariance)))
+            if e.j == e.i + 1:
+                start.insert(e.j, start.atPose3(e.i).compose(T))
+        solutions.append(gtsam.LevenbergMarquardtOptimizer(factors, start).optimize())
+    a, b = solutions
+    assert max(np.abs(a.atPose3(k).localCoordinates(b.atPose3(k))).max() for k in a.keys()) < 1e-6

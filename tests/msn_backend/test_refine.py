@@ -214,3 +214,13 @@ def test_the_guess_start_is_each_robots_own_poses_moved_onto_the_estimate(cfg):
             assert pose3_from_array(row_of[kf.key]).equals(expected, 1e-9), kf.id
     assert backend.guesses(estimate).size() == 230
     backend.close()
+
+
+def test_a_planar_graph_streams_without_recoveries(cfg):
+    """KITTI 05's 2D graph. With a fixed 1e-4 sigma out of the plane beside its loose odometry, iSAM2's Cholesky
+    failed 448 times while it streamed (each a damping prior and a rebuild), and a bare iSAM2 stopped at update
+    807; out-of-plane sigmas that follow the in-plane ones keep the factorization well conditioned."""
+    result = pgo.run(data_file("posegraphs/kitti_05_2d/kitti_05.g2o"), cfg)
+    assert result["recoveries"] == 0
+    assert "raw_isam2_failed" not in result
+    assert result["error_ratio"] <= 1.0 + 1e-6

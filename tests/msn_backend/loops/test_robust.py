@@ -79,7 +79,7 @@ def test_the_direction_an_edge_is_written_in_changes_no_decision(cfg):
     reversed, once with every edge reversed: GTSAM's w10000.graph writes its odometry newer -> older, and the
     layers then had no odometry chain (PCM refused every group of loops closing a drift for want of one)."""
     path = data_file("posegraphs/smallGrid3D/smallGrid3D.g2o")
-    clean = robust.read_pose_graph(path, cfg.graph.planar_lift_sigma)
+    clean = robust.read_pose_graph(path, cfg.graph.planar_lift_scale)
     spoiled = robust.with_edges(clean, clean.edges + robust.spoil(clean, robust.OutlierKind.RANDOM, 20, seed=3))
     flipped = robust.with_edges(
         spoiled, [e if robust.is_odometry(e) else robust.reversed_edge(e) for e in spoiled.edges]
