@@ -369,8 +369,9 @@ def test_a_trial_loop_that_still_disagrees_once_in_stays_out(cfg):
 
 
 def test_the_benchmark_divides_by_the_best_known_optimum_of_the_clean_graph(cfg):
-    """MIT: LM from its odometry ends at 385.12 and chordal throws, while its optimum is 20.60 (the backend's own
-    run of the clean graph finds it); divided by the former, every ratio came out 18.7 times too small."""
+    """MIT: LM from its odometry ends at 385.12, while its optimum is 20.60 (chordal finds it, since the lift's
+    out-of-plane sigmas follow the in-plane ones; it threw before, and the backend's own run of the clean graph
+    finds it too); divided by the former, every ratio came out 18.7 times too small."""
     result = robust.run(
         data_file("posegraphs/MIT/MIT.g2o"), cfg, robust.OutlierKind.RANDOM, 10, 0, with_baselines=False
     )
