@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gtsam
-import msgspec
 import numpy as np
 
 from factors.builders import (
@@ -535,11 +534,12 @@ class Backend:
         self._report_loops([lp for lp in decided if lp.status in (LoopStatus.REJECTED, LoopStatus.HELD)])
         return accepted
 
-    def _loop_record(self, lp: Loop, kernel_param: float | None = None) -> FactorRecord:
-        """The loop's factor as sent (its direction, the configured kernel, at today's noise scale unless given)."""
+    def _loop_record(self, lp: Loop, kernel_param: float | None = None, record_id: int | None = None) -> FactorRecord:
+        """The loop's factor as sent (its direction, the configured kernel, at today's noise scale unless given),
+        under its record id unless given."""
         g = self.cfg.graph
         return between_record(
-            lp.record_id,
+            lp.record_id if record_id is None else record_id,
             FactorKind.LOOP,
             lp.key_from,
             lp.key_to,
@@ -579,10 +579,7 @@ class Backend:
         loops = [self.loops.loops[i] for i in entry.loop_ids]
         remove = [lp.record_id for lp in loops]
         ids = [self.assembler.take_id() for _ in loops]
-        added = [
-            msgspec.structs.replace(self._loop_record(lp, entry.kernel_param), id=rid)
-            for lp, rid in zip(loops, ids, strict=True)
-        ]
+        added = [self._loop_record(lp, entry.kernel_param, rid) for lp, rid in zip(loops, ids, strict=True)]
         try:
             result = self.core.update(added, remove=remove)
         except GraphCoreError as exc:  # the core is as it was: the loops keep their records (so does a replay)
