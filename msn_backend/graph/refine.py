@@ -170,41 +170,52 @@ def tree_values(records: list[FactorRecord], seeds: gtsam.Values, fallback: gtsa
     streaming order, unlike the odometry the backend composed as keyframes arrived. Keys the tree does not
     reach keep their ``fallback`` value.
     """
-    edges: dict[int, list[tuple[tuple[int, float], int, gtsam.Pose3]]] = {}
-    for r in records:
-        if not r.is_between or r.kind is FactorKind.DAMPING:
-            continue
-        a, b = r.keys
-        sign, logdet = np.linalg.slogdet(np.asarray(r.covariance, dtype=float).reshape(6, 6))
-        cost = (0 if _consecutive(a, b) else 1, float(logdet) if sign > 0 else float("inf"))
-        T = pose3_from_msg(r.measurement)
-        edges.setdefault(a, []).append((cost, b, T))
-        edges.setdefault(b, []).append((cost, a, T.inverse()))
+    poses: dict[int, gtsam.Pose3] = {k: seeds.atPose3(k) for k in seeds.keys()}
+    between = [r for r in records if r.is_between and r.kind is not FactorKind.DAMPING]
+    if any(k not in poses for r in between for k in r.keys):
+        _grow_tree(between, poses)
     out = gtsam.Values()
-    heap: list[tuple[tuple[int, float], int, int, int, gtsam.Pose3]] = []
-    tie = 0  # unique: the heap never compares poses
+    for k, T in poses.items():
+        out.insert(k, T)
+    for k in fallback.keys():
+        if k not in poses:
+            out.insert(k, fallback.atPose3(k))
+    return out
+
+
+def _grow_tree(between: list[FactorRecord], poses: dict[int, gtsam.Pose3]) -> None:
+    """Prim's growth from the poses there: the cheapest edge to a new key first (costs as in tree_values).
+
+    A measurement is only made a Pose3 when its edge joins the tree: the tree uses one edge per key, a graph
+    like parking-garage has four for each.
+    """
+    covariances = np.asarray([r.covariance for r in between], dtype=float).reshape(-1, 6, 6)
+    signs, logdets = np.linalg.slogdet(covariances) if between else (np.empty(0), np.empty(0))
+    edges: dict[int, list[tuple[tuple[int, float], int, int, bool]]] = {}
+    for n, r in enumerate(between):
+        a, b = r.keys
+        cost = (0 if _consecutive(a, b) else 1, float(logdets[n]) if signs[n] > 0 else float("inf"))
+        edges.setdefault(a, []).append((cost, n, b, False))
+        edges.setdefault(b, []).append((cost, n, a, True))
+    heap: list[tuple[tuple[int, float], int, int, int, int, bool]] = []
+    tie = 0  # first pushed, first taken among equal costs
 
     def grow(key: int) -> None:
         nonlocal tie
-        for cost, other, T in edges.get(key, ()):
-            if not out.exists(other):
-                heapq.heappush(heap, (cost, tie, key, other, T))
+        for cost, n, other, inverse in edges.get(key, ()):
+            if other not in poses:
+                heapq.heappush(heap, (cost, tie, n, key, other, inverse))
                 tie += 1
 
-    for k in seeds.keys():
-        out.insert(k, seeds.atPose3(k))
-    for k in seeds.keys():
+    for k in list(poses):
         grow(k)
     while heap:
-        _, _, parent, key, T = heapq.heappop(heap)
-        if out.exists(key):
+        _, _, n, parent, key, inverse = heapq.heappop(heap)
+        if key in poses:
             continue
-        out.insert(key, out.atPose3(parent).compose(T))
+        T = pose3_from_msg(between[n].measurement)
+        poses[key] = poses[parent].compose(T.inverse() if inverse else T)
         grow(key)
-    for k in fallback.keys():
-        if not out.exists(k):
-            out.insert(k, fallback.atPose3(k))
-    return out
 
 
 def tree_seeds(records: list[FactorRecord], initial: gtsam.Values) -> gtsam.Values:
