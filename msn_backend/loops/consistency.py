@@ -56,6 +56,15 @@ CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
 
 
+NEWCOMER_ROUNDS = 2
+"""Solves of the winning set without the loops it would add whose innovation is beyond the fence (see
+``without_outlying_newcomers`` in :func:`check`)."""
+NEWCOMER_SCREEN = 20.0
+"""Only loops with a residual above the fence over this get the innovation test (a joint marginal each, 90 ms
+on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
+over its own, in one dimension: 1.9 for sphere2500's false one, 1.2-1.5 for sphere_bignoise_vertex3's tail."""
+
+
 @dataclass
 class Verdict:
     values: gtsam.Values
@@ -256,6 +265,73 @@ def check(
             out[i] = gates.gate_d2(pose3_from_msg(r.measurement), cov, T_est, gates.relative_covariance(T_est, joint))
         return out
 
+    def in_set_innovations(p: _Proposal, among: list[int]) -> dict[int, float]:
+        """The innovation d2 of loops of ``p``'s set: r^T (Sigma_loop - Sigma_rel)^-1 r, Sigma_rel from the joint
+        marginal of its poses at the solution with it in. That equals its innovation against the set without it
+        (the test the gate makes on arrival), with no solve of that set. A loop whose marginal fails is left out
+        of the answer (it keeps its place)."""
+        try:
+            marginals = gtsam.Marginals(graph_from_records(base + [candidates[i] for i in p.inliers]), p.values)
+        except RuntimeError:
+            return {}
+        out: dict[int, float] = {}
+        for i in among:
+            if time.perf_counter() > deadline:
+                break
+            r = candidates[i]
+            a, b = r.keys
+            try:
+                joint = marginals.jointMarginalCovariance([a, b]).fullMatrix()
+            except RuntimeError:
+                continue
+            T_est = p.values.atPose3(a).between(p.values.atPose3(b))
+            shrunk = np.reshape(r.covariance, (6, 6)) - gates.relative_covariance(T_est, joint)
+            if np.all(np.linalg.eigvalsh(0.5 * (shrunk + shrunk.T)) > 0):
+                out[i] = gates.residual_d2(pose3_from_msg(r.measurement), shrunk, T_est)
+        return out
+
+    def without_outlying_newcomers(best: _Proposal) -> _Proposal:
+        """The winning set without the loops the live graph lacks whose innovation is beyond the loops' scale.
+
+        Sets are compared whole, and a false local loop in a set (two poses a few steps apart said to coincide)
+        is only its share of the disagreement: sphere2500 with 100 local false loops, PCM refused 2493 -> 2495 and
+        the final check put it back at a residual d2 of 16.4, under the threshold of 22.5. Its innovation (its
+        disagreement with the rest of the set, what the gate tests on arrival) is 32.7, and the 2,450 true loops'
+        largest is 4.8: their residuals' 90th percentile is 0.52, so the fence (50 times it, 26) just does not
+        bind. So a loop the check would add must have its innovation under the fence too. Only where the fence
+        does not bind: where it does, the threshold is the fence, and an innovation rule there refused a true
+        loop of KITTI 00 (innovation 8.93). With honest covariances the fence is far above the threshold and keeps
+        the chi-square tail of true loops: sphere_bignoise_vertex3's largest innovation is 1.5 times the
+        threshold, and its fence is 19 times the threshold.
+        """
+        plausible = np.asarray(best.residual)[np.asarray(best.residual) <= limit]
+        if fence <= 0 or plausible.size < FENCE_MIN_LOOPS:
+            return best
+        cap = fence * float(np.percentile(plausible, FENCE_QUANTILE))
+        started, tested = time.perf_counter(), 0
+        for _ in range(NEWCOMER_ROUNDS):
+            screen = cap / NEWCOMER_SCREEN
+            newcomers = sorted((i for i in best.inliers if not accepted[i] and best.residual[i] > screen),
+                               key=lambda i: -best.residual[i])  # fmt: skip
+            if not newcomers or time.perf_counter() > deadline:
+                break
+            innovation = in_set_innovations(best, newcomers)
+            tested += len(innovation)
+            out = {i for i, v in innovation.items() if v > cap}
+            if not out:
+                break
+            attempts["newcomer_innovation"] = (
+                ", ".join(f"{i}: {innovation[i]:.3g}" for i in sorted(out)) + f" > {cap:.3g}"
+            )
+            try:
+                best = solved(best.name, [i for i in best.inliers if i not in out], best.values)
+            except RuntimeError as exc:
+                attempts["newcomer_innovation"] += f"; solve without them failed: {first_line(exc)}"
+                break
+        if tested:
+            attempts["newcomers"] = f"{tested} innovations tested ({time.perf_counter() - started:.2f} s)"
+        return best
+
     def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
         """The held loops added to the live set a chunk at a time, in the order they came, each chunk kept where
         it agrees with the solution with it."""
@@ -410,6 +486,8 @@ def check(
         # threshold of 11.4; two such loops put a third on the map's error).
         if tried.cost < best.cost and tried.residual[i] <= admit:
             best = tried
+    if t >= limit:
+        best = without_outlying_newcomers(best)
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
     try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)

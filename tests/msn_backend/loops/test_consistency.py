@@ -94,3 +94,40 @@ def test_with_honest_covariances_a_loop_in_the_chi_square_tail_that_lowers_the_c
     v = consistency.check(base, [tail], [False], values, proposed=[True], limit=limit, fence=0.0)
     assert v.inliers == [0], v.attempts
     assert limit < v.d2[0] <= consistency.OUTLIER_COST * limit
+
+
+def test_a_local_loop_the_check_would_add_needs_its_innovation_under_the_fence():
+    """Sets are compared whole, and a false local loop in a set is only its share of the disagreement: here it
+    closes three odometry steps said to be three times as uncertain as itself, so its residual in the all-loop
+    solution is a quarter of its innovation (40), and leaving it out is priced at its own residual there (capped at
+    twice the threshold of 22.5), above what the bend costs. The true loops' covariances are overstated 3 times,
+    as sphere2500's are about 10 times: their residuals' 90th percentile puts the fence just above the threshold.
+    The all-loop set wins with the false loop in (sphere2500 with 100 local false loops: 2493 -> 2495, error ratio
+    1.011) unless a loop the check would add has its innovation under the fence."""
+    n, cov = 60, np.diag([1e-6] * 3 + [1e-2] * 3)
+    gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([10 * np.sin(2 * np.pi * i / n),
+          10 * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
+    base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
+    base += [between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), cov)
+             for i in range(1, n)]  # fmt: skip
+    values = gtsam.Values()
+    for i, T in enumerate(gt):
+        values.insert(i, T)
+    rng = np.random.default_rng(0)
+    true = []
+    for k in range(12):
+        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), cov / 3))
+        z = gt[48 + k].between(gt[k]).compose(noise)
+        true.append(between_record(100 + k, FactorKind.LOOP, 48 + k, k, msg_from_pose3(z), cov))
+    offset = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, np.sqrt(40.0 * 0.04), 0.0]))
+    false = between_record(200, FactorKind.LOOP, 23, 20, msg_from_pose3(gt[23].between(gt[20]).compose(offset)), cov)
+    accepted = [True] * 12 + [False]
+    clean = consistency.check(base, true, [True] * 12, values)
+    fence = 50.0 * np.percentile(clean.d2, 90)
+    assert clean.limit == 22.46 < fence < 40.0  # the fence does not bind; the false loop's innovation is beyond it
+    v = consistency.check(base, true + [false], accepted, values, proposed=[False] * 13)
+    assert v.inliers == list(range(12)), v.attempts
+    assert "newcomer_innovation" in v.attempts
+    # In the live graph with the others, the loop agrees with the solution: only its innovation tells.
+    kept = consistency.check(base, true + [false], [True] * 13, values)
+    assert kept.d2[12] < kept.limit
