@@ -56,9 +56,11 @@ CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
 
 
+NEWCOMER_FENCE = 20.0
+"""A loop the check would add needs its innovation under this many times the plausible loops' 90th percentile
+of residual d2 (see ``without_outlying_newcomers`` in :func:`check`)."""
 NEWCOMER_ROUNDS = 2
-"""Solves of the winning set without the loops it would add whose innovation is beyond the fence (see
-``without_outlying_newcomers`` in :func:`check`)."""
+"""Solves of the winning set without the loops it would add whose innovation is beyond that."""
 NEWCOMER_SCREEN = 20.0
 """Only loops with a residual above the fence over this get the innovation test (a joint marginal each, 90 ms
 on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
@@ -294,20 +296,21 @@ def check(
         """The winning set without the loops the live graph lacks whose innovation is beyond the loops' scale.
 
         Sets are compared whole, and a false local loop in a set (two poses a few steps apart said to coincide)
-        is only its share of the disagreement: sphere2500 with 100 local false loops, PCM refused 2493 -> 2495 and
-        the final check put it back at a residual d2 of 16.4, under the threshold of 22.5. Its innovation (its
-        disagreement with the rest of the set, what the gate tests on arrival) is 32.7, and the 2,450 true loops'
-        largest is 4.8: their residuals' 90th percentile is 0.52, so the fence (50 times it, 26) just does not
-        bind. So a loop the check would add must have its innovation under the fence too. Only where the fence
-        does not bind: where it does, the threshold is the fence, and an innovation rule there refused a true
-        loop of KITTI 00 (innovation 8.93). With honest covariances the fence is far above the threshold and keeps
-        the chi-square tail of true loops: sphere_bignoise_vertex3's largest innovation is 1.5 times the
-        threshold, and its fence is 19 times the threshold.
+        is only its share of the disagreement. sphere2500 with 100 local false loops: PCM refused 2493 -> 2495 and
+        the final check put it back at a residual d2 of 16.4, under the threshold of 22.5, with an innovation (its
+        disagreement with the rest of the set, what the gate tests on arrival) of 32.7. The true loops' residuals
+        have a 90th percentile of 0.52 (the fence, 50 times it, just does not bind), and their largest innovation
+        is 4.8. With 500 local false loops, five more got in at innovations of 15.2-25.3, under chi-square's
+        quantile, while the true loops' largest was 6.7 (12.6 times the percentile). So a loop the check would add
+        needs an innovation under ``NEWCOMER_FENCE`` times the percentile. Only where the fence does not bind:
+        where it does, the threshold is the fence, and an innovation rule there refused a true loop of KITTI 00
+        (innovation 8.93). With honest covariances the cap is far above the threshold and keeps the chi-square
+        tail of true loops: sphere_bignoise_vertex3's largest innovation is 3.9 times the percentile.
         """
         plausible = np.asarray(best.residual)[np.asarray(best.residual) <= limit]
         if fence <= 0 or plausible.size < FENCE_MIN_LOOPS:
             return best
-        cap = fence * float(np.percentile(plausible, FENCE_QUANTILE))
+        cap = NEWCOMER_FENCE * float(np.percentile(plausible, FENCE_QUANTILE))
         started, tested = time.perf_counter(), 0
         for _ in range(NEWCOMER_ROUNDS):
             screen = cap / NEWCOMER_SCREEN

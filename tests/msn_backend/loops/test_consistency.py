@@ -96,14 +96,14 @@ def test_with_honest_covariances_a_loop_in_the_chi_square_tail_that_lowers_the_c
     assert limit < v.d2[0] <= consistency.OUTLIER_COST * limit
 
 
-def test_a_local_loop_the_check_would_add_needs_its_innovation_under_the_fence():
+def test_a_local_loop_the_check_would_add_needs_its_innovation_within_the_loops_own_scale():
     """Sets are compared whole, and a false local loop in a set is only its share of the disagreement: here it
     closes three odometry steps said to be three times as uncertain as itself, so its residual in the all-loop
     solution is a quarter of its innovation (40), and leaving it out is priced at its own residual there (capped at
     twice the threshold of 22.5), above what the bend costs. The true loops' covariances are overstated 3 times,
     as sphere2500's are about 10 times: their residuals' 90th percentile puts the fence just above the threshold.
     The all-loop set wins with the false loop in (sphere2500 with 100 local false loops: 2493 -> 2495, error ratio
-    1.011) unless a loop the check would add has its innovation under the fence."""
+    1.011) unless a loop the check would add has its innovation under a cap on the loops' own scale."""
     n, cov = 60, np.diag([1e-6] * 3 + [1e-2] * 3)
     gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([10 * np.sin(2 * np.pi * i / n),
           10 * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
@@ -123,8 +123,9 @@ def test_a_local_loop_the_check_would_add_needs_its_innovation_under_the_fence()
     false = between_record(200, FactorKind.LOOP, 23, 20, msg_from_pose3(gt[23].between(gt[20]).compose(offset)), cov)
     accepted = [True] * 12 + [False]
     clean = consistency.check(base, true, [True] * 12, values)
-    fence = 50.0 * np.percentile(clean.d2, 90)
-    assert clean.limit == 22.46 < fence < 40.0  # the fence does not bind; the false loop's innovation is beyond it
+    p90 = np.percentile(clean.d2, 90)
+    assert clean.limit == 22.46 < 50.0 * p90  # the fence does not bind
+    assert consistency.NEWCOMER_FENCE * p90 < 40.0  # the false loop's innovation is beyond the newcomers' cap
     v = consistency.check(base, true + [false], accepted, values, proposed=[False] * 13)
     assert v.inliers == list(range(12)), v.attempts
     assert "newcomer_innovation" in v.attempts
