@@ -62,9 +62,9 @@ of residual d2 (see ``without_outlying_newcomers`` in :func:`check`)."""
 NEWCOMER_ROUNDS = 2
 """Solves of the winning set without the loops it would add whose innovation is beyond that."""
 NEWCOMER_SCREEN = 20.0
-"""Only loops with a residual above the fence over this get the innovation test (a joint marginal each, 90 ms
+"""Only loops with a residual above the cap over this get the innovation test (a joint marginal each, 90 ms
 on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
-over its own, in one dimension: 1.9 for sphere2500's false one, 1.2-1.5 for sphere_bignoise_vertex3's tail."""
+over its own, in one dimension: 2.0 for sphere2500's false one, 1.25-1.45 for sphere_bignoise_vertex3's tail."""
 
 
 @dataclass
