@@ -248,13 +248,24 @@ def check(
         )
         if not border or time.perf_counter() > innovation_deadline:
             return d2
+        out = list(d2)
+        for i, v in innovation_d2(inliers, values, border, innovation_deadline).items():
+            out[i] = v
+        return out
+
+    def innovation_d2(inliers: list[int], values: gtsam.Values, among: list[int], until: float) -> dict[int, float]:
+        """The innovation d2 of each loop of ``among`` at the solution ``values`` of the set ``inliers``, from the
+        joint marginal of its poses there (Sigma_rel): r^T (Sigma_loop + Sigma_rel)^-1 r for a loop out of the
+        set, r^T (Sigma_loop - Sigma_rel)^-1 r for one in it, which equals its innovation against the set without
+        it, with no solve of that set. A loop whose marginal fails, or that ``until`` cuts, is not in the answer."""
         try:
             marginals = gtsam.Marginals(graph_from_records(base + [candidates[i] for i in inliers]), values)
         except RuntimeError:
-            return d2
-        out = list(d2)
-        for i in border:
-            if time.perf_counter() > innovation_deadline:
+            return {}
+        inside = set(inliers)
+        out: dict[int, float] = {}
+        for i in among:
+            if time.perf_counter() > until:
                 break
             r = candidates[i]
             a, b = r.keys
@@ -263,33 +274,10 @@ def check(
             except RuntimeError:
                 continue
             T_est = values.atPose3(a).between(values.atPose3(b))
-            cov = np.reshape(r.covariance, (6, 6))
-            out[i] = gates.gate_d2(pose3_from_msg(r.measurement), cov, T_est, gates.relative_covariance(T_est, joint))
-        return out
-
-    def in_set_innovations(p: _Proposal, among: list[int]) -> dict[int, float]:
-        """The innovation d2 of loops of ``p``'s set: r^T (Sigma_loop - Sigma_rel)^-1 r, Sigma_rel from the joint
-        marginal of its poses at the solution with it in. That equals its innovation against the set without it
-        (the test the gate makes on arrival), with no solve of that set. A loop whose marginal fails is left out
-        of the answer (it keeps its place)."""
-        try:
-            marginals = gtsam.Marginals(graph_from_records(base + [candidates[i] for i in p.inliers]), p.values)
-        except RuntimeError:
-            return {}
-        out: dict[int, float] = {}
-        for i in among:
-            if time.perf_counter() > deadline:
-                break
-            r = candidates[i]
-            a, b = r.keys
-            try:
-                joint = marginals.jointMarginalCovariance([a, b]).fullMatrix()
-            except RuntimeError:
-                continue
-            T_est = p.values.atPose3(a).between(p.values.atPose3(b))
-            shrunk = np.reshape(r.covariance, (6, 6)) - gates.relative_covariance(T_est, joint)
-            if np.all(np.linalg.eigvalsh(0.5 * (shrunk + shrunk.T)) > 0):
-                out[i] = gates.residual_d2(pose3_from_msg(r.measurement), shrunk, T_est)
+            rel = gates.relative_covariance(T_est, joint)
+            cov = np.reshape(r.covariance, (6, 6)) + (-rel if i in inside else rel)
+            if np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0):
+                out[i] = gates.residual_d2(pose3_from_msg(r.measurement), cov, T_est)
         return out
 
     def without_outlying_newcomers(best: _Proposal) -> _Proposal:
@@ -318,7 +306,7 @@ def check(
                                key=lambda i: -best.residual[i])  # fmt: skip
             if not newcomers or time.perf_counter() > deadline:
                 break
-            innovation = in_set_innovations(best, newcomers)
+            innovation = innovation_d2(best.inliers, best.values, newcomers, deadline)
             tested += len(innovation)
             out = {i for i, v in innovation.items() if v > cap}
             if not out:
