@@ -107,11 +107,19 @@ def threshold(d2: list[float] | np.ndarray, limit: float, fence: float) -> float
     (smallGrid3D) to 39.7 (parking-garage) times that percentile; false loops of the Vertigo benchmark start at
     3.3 (a local one on M3500 that nearly is a true loop) and mostly far above 10.
     """
+    scale = loops_scale(d2, limit)
+    if fence <= 0 or scale is None:
+        return limit
+    return float(min(limit, fence * scale))
+
+
+def loops_scale(d2: list[float] | np.ndarray, limit: float) -> float | None:
+    """The plausible loops' (d2 under ``limit``) 90th percentile of d2; None with too few of them to tell."""
     d2 = np.asarray(d2, dtype=float)
     plausible = d2[d2 <= limit]
-    if fence <= 0 or plausible.size < FENCE_MIN_LOOPS:
-        return limit
-    return float(min(limit, fence * np.percentile(plausible, FENCE_QUANTILE)))
+    if plausible.size < FENCE_MIN_LOOPS:
+        return None
+    return float(np.percentile(plausible, FENCE_QUANTILE))
 
 
 def residual_d2(record: FactorRecord, values: gtsam.Values) -> float:
@@ -295,10 +303,10 @@ def check(
         (innovation 8.93). With honest covariances the cap is far above the threshold and keeps the chi-square
         tail of true loops: sphere_bignoise_vertex3's largest innovation is 3.9 times the percentile.
         """
-        plausible = np.asarray(best.residual)[np.asarray(best.residual) <= limit]
-        if fence <= 0 or plausible.size < FENCE_MIN_LOOPS:
+        scale = loops_scale(best.residual, limit)
+        if fence <= 0 or scale is None:
             return best
-        cap = NEWCOMER_FENCE * float(np.percentile(plausible, FENCE_QUANTILE))
+        cap = NEWCOMER_FENCE * scale
         started, tested = time.perf_counter(), 0
         for _ in range(NEWCOMER_ROUNDS):
             screen = cap / NEWCOMER_SCREEN
