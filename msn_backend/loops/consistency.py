@@ -331,6 +331,36 @@ def check(
             attempts["newcomers"] = f"{tested} innovations tested ({time.perf_counter() - started:.2f} s)"
         return best
 
+    def with_agreeing(best: _Proposal) -> _Proposal:
+        """The winning set with the loops left out that agree with its solution, while the cost falls.
+
+        A proposal's growth stops after ``CLASSIFY_ROUNDS`` solves, and the trials move the solution too: on the
+        KITTI 00 simulator, with every loop decided at the end of the stream (the live map was odometry), the
+        winner had grown from 160 loops to 1,002 in four rounds and was still growing; 39 true loops agreed with
+        its solution (d2 0.9-20.5 against a threshold of 22.5) and stayed out. Loops are only added here, never
+        dropped: the trials let in loops from the chi-square tail, which a regrowth would drop again. Only where
+        the fence does not bind: where it does, a loop that agrees barely may be one the pruning took out.
+        """
+        started, rounds = time.perf_counter(), 0
+        for _ in range(CLASSIFY_ROUNDS):
+            inside = set(best.inliers)
+            agreeing = [i for i, v in enumerate(best.d2) if v <= t and i not in inside]
+            if not agreeing or time.perf_counter() > deadline:
+                break
+            try:
+                grown = solved(best.name, sorted(best.inliers + agreeing), best.values)
+            except RuntimeError:
+                break
+            if grown.cost >= best.cost:
+                break
+            best, rounds = grown, rounds + 1
+        if rounds:
+            attempts["agreeing"] = (
+                f"{len(best.inliers)} loops in after {rounds} rounds with the agreeing ones"
+                f" ({time.perf_counter() - started:.2f} s)"
+            )
+        return best
+
     def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
         """The held loops added to the live set a chunk at a time, in the order they came, each chunk kept where
         it agrees with the solution with it."""
@@ -486,7 +516,7 @@ def check(
         if tried.cost < best.cost and tried.residual[i] <= admit:
             best = tried
     if t >= limit:
-        best = without_outlying_newcomers(best)
+        best = without_outlying_newcomers(with_agreeing(best))
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
     try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)

@@ -132,3 +132,31 @@ def test_a_local_loop_the_check_would_add_needs_its_innovation_within_the_loops_
     # In the live graph with the others, the loop agrees with the solution: only its innovation tells.
     kept = consistency.check(base, true + [false], [True] * 13, values)
     assert kept.d2[12] < kept.limit
+
+
+def test_no_loop_that_agrees_with_the_winning_solution_is_left_out_when_its_growth_was_cut_short():
+    """A proposal grows by what agrees with its solution, ``CLASSIFY_ROUNDS`` solves at most, and on a large
+    graph each solve stops short of convergence: on the KITTI 00 simulator, with every loop decided at the end of
+    the stream, the winner was still growing (160, 691, 876, 1,002 loops) when its rounds ran out, and 39 true
+    loops that agreed with its solution stayed out. Here two laps whose heading drifts 0.05 rad a step, every
+    loop held for the check, and solves cut at two iterations stand for that: 20 of the 100 true loops agreed and
+    stayed out before the winner took in what agrees with it."""
+    n, rng = 200, np.random.default_rng(1)
+    odo, cov = np.diag([0.05**2] * 3 + [1e-4] * 3), np.diag([1e-4] * 3 + [1e-2] * 3)
+    gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([10 * np.sin(2 * np.pi * i / n),
+          10 * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(2 * n)]  # fmt: skip
+    base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
+    values = gtsam.Values()
+    values.insert(0, gt[0])
+    for i in range(1, 2 * n):
+        z = gt[i - 1].between(gt[i]).compose(gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), odo)))
+        base.append(between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(z), odo))
+        values.insert(i, values.atPose3(i - 1).compose(z))
+    loops = []
+    for k in range(0, n, 2):  # every second pose of the second lap sees its place on the first
+        z = gt[n + k].between(gt[k]).compose(gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), cov)))
+        loops.append(between_record(1000 + k, FactorKind.LOOP, n + k, k, msg_from_pose3(z), cov))
+    m = len(loops)
+    v = consistency.check(base, loops, [False] * m, values, proposed=[True] * m, max_iterations=2)
+    assert [i for i in range(m) if i not in v.inliers and v.d2[i] <= v.limit] == [], v.attempts
+    assert v.inliers == list(range(m)), v.attempts
