@@ -337,7 +337,9 @@ def check(
         A proposal's growth stops after ``CLASSIFY_ROUNDS`` solves, and the trials move the solution too: on the
         KITTI 00 simulator, with every loop decided at the end of the stream (the live map was odometry), the
         winner had grown from 160 loops to 1,002 in four rounds and was still growing; 39 true loops agreed with
-        its solution (d2 0.9-20.5 against a threshold of 22.5) and stayed out. Loops are only added here, never
+        its solution (d2 0.9-20.5 against a threshold of 22.5) and stayed out. Before the trials as well as after:
+        with look-alikes 2-8 m from their place, the ten trials went to loops that agreed once their neighbours
+        were in, and two runs of 13 true loops at d2 10,000 were never tried. Loops are only added here, never
         dropped: the trials let in loops from the chi-square tail, which a regrowth would drop again. Only where
         the fence does not bind: where it does, a loop that agrees barely may be one the pruning took out.
         """
@@ -493,6 +495,8 @@ def check(
         # not call overstated: loose ones let a bent map agree with everything.
         best = min(unanimous, key=lambda p: p.cost)
         attempts["unanimous"] = f"{best.name}: all {len(candidates)} loops in and agreeing"
+    if t >= limit:  # before the trials too: they are for loops that disagree
+        best = with_agreeing(best)
     # Trials: a loop the layers let through that no proposal could agree with may close a drift alone (its
     # residual left out is its whole innovation, and DCS ignores it). Each goes in if the cost falls with it.
     trials = sorted((i for i in more if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]
