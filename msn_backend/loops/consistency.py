@@ -56,12 +56,12 @@ CLASSIFY_ROUNDS = 4
 """Plain solves of a proposal, each over what agreed with the one before, before its set is taken as it is."""
 
 
-NEWCOMER_FENCE = 20.0
-"""A loop the check would add needs its innovation under this many times the plausible loops' 90th percentile
-of residual d2 (see ``without_outlying_newcomers`` in :func:`check`)."""
-NEWCOMER_ROUNDS = 2
-"""Solves of the winning set without the loops it would add whose innovation is beyond that."""
-NEWCOMER_SCREEN = 20.0
+INNOVATION_FENCE = 20.0
+"""A loop of the winning set needs its innovation under this many times the plausible loops' 90th percentile
+of residual d2 (see ``without_outlying`` in :func:`check`)."""
+INNOVATION_ROUNDS = 2
+"""Solves of the winning set without the loops whose innovation is beyond that."""
+INNOVATION_SCREEN = 20.0
 """Only loops with a residual above the cap over this get the innovation test (a joint marginal each, 90 ms
 on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
 over its own, in one dimension: 2.0 for sphere2500's false one, 1.25-1.45 for sphere_bignoise_vertex3's tail."""
@@ -288,8 +288,8 @@ def check(
                 out[i] = gates.residual_d2(pose3_from_msg(r.measurement), cov, T_est)
         return out
 
-    def without_outlying_newcomers(best: _Proposal) -> _Proposal:
-        """The winning set without the loops the live graph lacks whose innovation is beyond the loops' scale.
+    def without_outlying(best: _Proposal) -> _Proposal:
+        """The winning set without the loops whose innovation is beyond the loops' scale.
 
         Sets are compared whole, and a false local loop in a set (two poses a few steps apart said to coincide)
         is only its share of the disagreement. sphere2500 with 100 local false loops: PCM refused 2493 -> 2495 and
@@ -297,38 +297,40 @@ def check(
         disagreement with the rest of the set, what the gate tests on arrival) of 32.7. The true loops' residuals
         have a 90th percentile of 0.52 (the fence, 50 times it, just does not bind), and their largest innovation
         is 4.8. With 500 local false loops, five more got in at innovations of 15.2-25.3, under chi-square's
-        quantile, while the true loops' largest was 6.7 (12.6 times the percentile). So a loop the check would add
-        needs an innovation under ``NEWCOMER_FENCE`` times the percentile. Only where the fence does not bind:
-        where it does, the threshold is the fence, and an innovation rule there refused a true loop of KITTI 00
-        (innovation 8.93). With honest covariances the cap is far above the threshold and keeps the chi-square
-        tail of true loops: sphere_bignoise_vertex3's largest innovation is 3.9 times the percentile.
+        quantile, while the true loops' largest was 6.7 (12.6 times the percentile). So a loop of the set needs an
+        innovation under ``INNOVATION_FENCE`` times the percentile. The live graph's loops too: in another run
+        with 500, a background check during the stream had let three in early (1 -> 3, 13 -> 15, 27 -> 31, when
+        few loops tied those poses), and the final check kept them at residuals of 9.3-20.8 (error ratio 1.027);
+        their innovations were 16.9-38.8 against a cap of 10.5, the true loops' largest 6.5. Only where the fence
+        does not bind: where it does, the threshold is the fence, and an innovation rule there refused a true loop
+        of KITTI 00 (innovation 8.93). With honest covariances the cap is far above the threshold and keeps the
+        chi-square tail of true loops: sphere_bignoise_vertex3's largest innovation is 3.9 times the percentile.
         """
         scale = loops_scale(best.residual, limit)
         if fence <= 0 or scale is None:
             return best
-        cap = NEWCOMER_FENCE * scale
+        cap = INNOVATION_FENCE * scale
         started, tested = time.perf_counter(), 0
-        for _ in range(NEWCOMER_ROUNDS):
-            screen = cap / NEWCOMER_SCREEN
-            newcomers = sorted((i for i in best.inliers if not accepted[i] and best.residual[i] > screen),
-                               key=lambda i: -best.residual[i])  # fmt: skip
-            if not newcomers or time.perf_counter() > deadline:
+        for _ in range(INNOVATION_ROUNDS):
+            screen = cap / INNOVATION_SCREEN
+            tested_now = sorted((i for i in best.inliers if best.residual[i] > screen), key=lambda i: -best.residual[i])
+            if not tested_now or time.perf_counter() > deadline:
                 break
-            innovation = innovation_d2(best.inliers, best.values, newcomers, deadline)
+            innovation = innovation_d2(best.inliers, best.values, tested_now, deadline)
             tested += len(innovation)
             out = {i for i, v in innovation.items() if v > cap}
             if not out:
                 break
-            attempts["newcomer_innovation"] = (
+            attempts["outlying_innovation"] = (
                 ", ".join(f"{i}: {innovation[i]:.3g}" for i in sorted(out)) + f" > {cap:.3g}"
             )
             try:
                 best = solved(best.name, [i for i in best.inliers if i not in out], best.values)
             except RuntimeError as exc:
-                attempts["newcomer_innovation"] += f"; solve without them failed: {first_line(exc)}"
+                attempts["outlying_innovation"] += f"; solve without them failed: {first_line(exc)}"
                 break
         if tested:
-            attempts["newcomers"] = f"{tested} innovations tested ({time.perf_counter() - started:.2f} s)"
+            attempts["innovations"] = f"{tested} innovations tested ({time.perf_counter() - started:.2f} s)"
         return best
 
     def with_agreeing(best: _Proposal) -> _Proposal:
@@ -520,7 +522,7 @@ def check(
         if tried.cost < best.cost and tried.residual[i] <= admit:
             best = tried
     if t >= limit:
-        best = without_outlying_newcomers(with_agreeing(best))
+        best = without_outlying(with_agreeing(best))
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
     try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)

@@ -125,10 +125,15 @@ def test_a_local_loop_the_check_would_add_needs_its_innovation_within_the_loops_
     clean = consistency.check(base, true, [True] * 12, values)
     p90 = np.percentile(clean.d2, 90)
     assert clean.limit == 22.46 < 50.0 * p90  # the fence does not bind
-    assert consistency.NEWCOMER_FENCE * p90 < 40.0  # the false loop's innovation is beyond the newcomers' cap
+    assert consistency.INNOVATION_FENCE * p90 < 40.0  # the false loop's innovation is beyond the cap
     v = consistency.check(base, true + [false], accepted, values, proposed=[False] * 13)
     assert v.inliers == list(range(12)), v.attempts
-    assert "newcomer_innovation" in v.attempts
+    assert "outlying_innovation" in v.attempts
+    # The same loop in the live graph (an earlier check let it in) goes out too, once the check runs at all (here
+    # a true loop is held for it).
+    held = [True] * 11 + [False] + [True]
+    retracted = consistency.check(base, true + [false], held, values, proposed=[False] * 11 + [True, False])
+    assert retracted.inliers == list(range(12)), retracted.attempts
     # In the live graph with the others, the loop agrees with the solution: only its innovation tells.
     kept = consistency.check(base, true + [false], [True] * 13, values)
     assert kept.d2[12] < kept.limit
