@@ -172,6 +172,12 @@ class _Proposal:
         return sum(v <= self.limit for v in self.d2)
 
     @property
+    def objective(self) -> float:
+        """Plain least squares over the set (the base and its loops at their residuals): a loop put in raises it by
+        half its innovation d2 (exactly, for a linear model), with no marginal to compute."""
+        return self.base_error + 0.5 * float(sum(self.residual[i] for i in self.inliers))
+
+    @property
     def cost(self) -> float:
         """Truncated least squares over everything: the base in full, each loop up to ``OUTLIER_COST`` times the
         threshold (what calling it an outlier costs).
@@ -518,8 +524,13 @@ def check(
             continue
         # In only if it agrees once in: a false local loop (two poses a few steps apart said to coincide) bends
         # the map a little and lowers the cost while it still disagrees (CSAIL: d2 33.6 -> 14.3 against a
-        # threshold of 11.4; two such loops put a third on the map's error).
-        if tried.cost < best.cost and tried.residual[i] <= admit:
+        # threshold of 11.4; two such loops put a third on the map's error). Where the fence binds, its
+        # innovation must agree too: the price of an outlier is small there, and intel with 500 random false
+        # loops let in one (11 -> 522) that went from a d2 of 93.9 out to 0.24 in, the cost falling by 1.6, at
+        # an innovation of 3.9 against a threshold of 3.5 (error ratio 1.082). CSAIL's true loop that closes a
+        # drift alone (2,109 out, 0.63 in) has an innovation of 7.0 against 11.4.
+        innovation = 2.0 * (tried.objective - best.objective)
+        if tried.cost < best.cost and tried.residual[i] <= admit and (t >= limit or innovation <= t):
             best = tried
     if t >= limit:
         best = without_outlying(with_agreeing(best))

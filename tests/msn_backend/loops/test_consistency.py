@@ -4,9 +4,9 @@ import gtsam
 import numpy as np
 
 from benchmarks import pgo
-from factors.builders import between_record, msg_from_pose3, prior_record
+from factors.builders import between_record, graph_from_records, msg_from_pose3, prior_record
 from factors.records import FactorKind
-from msn_backend.loops import consistency
+from msn_backend.loops import consistency, gates
 from tests.conftest import data_file
 
 COV = np.diag([1e-4] * 3 + [1e-2] * 3)
@@ -165,3 +165,53 @@ def test_no_loop_that_agrees_with_the_winning_solution_is_left_out_when_its_grow
     v = consistency.check(base, loops, [False] * m, values, proposed=[True] * m, max_iterations=2)
     assert [i for i in range(m) if i not in v.inliers and v.d2[i] <= v.limit] == [], v.attempts
     assert v.inliers == list(range(m)), v.attempts
+
+
+def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation_agrees():
+    """Overstated covariances (the fence binds) make the price of an outlier small, and a false loop across a
+    stretch of loose odometry lowers the cost as soon as its innovation is under twice the threshold: it bends the
+    map to a small residual (intel with 500 random false loops: 11 -> 522, d2 93.9 out and 0.24 in, innovation 3.9
+    against a threshold of 3.5, error ratio 1.082). A loop tried alone goes in only with its innovation (twice
+    the rise of the plain objective it brings) under the threshold, as a true loop closing a drift has it."""
+    n, rng = 80, np.random.default_rng(0)
+    odo, cov = np.diag([1e-4] * 3 + [1e-2] * 3), np.diag([1e-4] * 3 + [1e-2] * 3)
+    gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([10 * np.sin(2 * np.pi * i / n),
+          10 * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
+    base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
+    base += [between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), odo)
+             for i in range(1, n)]  # fmt: skip
+    values = gtsam.Values()
+    for i, T in enumerate(gt):
+        values.insert(i, T)
+    true = []
+    for k in range(12):  # their covariances overstated 100 times
+        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), cov / 100))
+        z = gt[68 + k].between(gt[k]).compose(noise)
+        true.append(between_record(100 + k, FactorKind.LOOP, 68 + k, k, msg_from_pose3(z), cov))
+    clean = consistency.check(base, true, [True] * 12, values)
+    t = clean.limit
+    assert t < 22.46  # the fence binds
+    # Two loops 50 -> 30 with tight covariances that contradict each other, so that no solve with both lets
+    # either agree and each is tried alone; their offsets sized to a chosen innovation against the clean
+    # solution (linearized there).
+    marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
+    T_50_30 = clean.values.atPose3(50).between(clean.values.atPose3(30))
+    rel = gates.relative_covariance(T_50_30, marginals.jointMarginalCovariance([50, 30]).fullMatrix())
+    tight, up = cov / 10, np.array([0, 0, 0, 0, 1.0, 0])
+
+    def verdict(innovation: float) -> consistency.Verdict:
+        step = np.sqrt(innovation / (up @ np.linalg.inv(tight + rel) @ up)) * up
+        pair = [
+            between_record(
+                200 + j, FactorKind.LOOP, 50, 30, msg_from_pose3(T_50_30.compose(gtsam.Pose3.Expmap(x))), tight
+            )  # fmt: skip
+            for j, x in enumerate((step, -1.3 * step))
+        ]
+        return consistency.check(
+            base, true + pair, [True] * 12 + [False] * 2, values, proposed=[False] * 12 + [True] * 2
+        )
+
+    for innovation, inliers in ((1.5 * t, list(range(12))), (0.5 * t, list(range(13)))):
+        v = verdict(innovation)
+        assert v.inliers == inliers, (innovation, v.attempts)
+        assert "trials" in v.attempts
