@@ -61,6 +61,9 @@ INNOVATION_FENCE = 20.0
 of residual d2 (see ``without_outlying`` in :func:`check`)."""
 INNOVATION_ROUNDS = 2
 """Solves of the winning set without the loops whose innovation is beyond that."""
+REVISIT_SPAN = 20
+"""Loops the check would add whose ends both lie within this many keyframe ids of another's ends (the same robots)
+make one revisit, tested whole (see ``without_outlying_revisits`` in :func:`check`)."""
 INNOVATION_SCREEN = 20.0
 """Only loops with a residual above the cap over this get the innovation test (a joint marginal each, 90 ms
 on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
@@ -371,6 +374,64 @@ def check(
             )
         return best
 
+    def revisits(loops: list[int]) -> list[list[int]]:
+        """``loops`` grouped into revisits: chained by ends within ``REVISIT_SPAN`` ids of each other's (keys of
+        one robot differ by the difference of its keyframe ids; another robot's are far apart)."""
+        ends = {i: tuple(sorted(candidates[i].keys)) for i in loops}
+        group = {i: i for i in loops}
+
+        def root(i: int) -> int:
+            while group[i] != i:
+                group[i] = group[group[i]]
+                i = group[i]
+            return i
+
+        for n, i in enumerate(loops):
+            for j in loops[n + 1 :]:
+                if all(abs(a - b) <= REVISIT_SPAN for a, b in zip(ends[i], ends[j], strict=True)):
+                    group[root(i)] = root(j)
+        members: dict[int, list[int]] = {}
+        for i in loops:
+            members.setdefault(root(i), []).append(i)
+        return list(members.values())
+
+    def without_outlying_revisits(best: _Proposal) -> _Proposal:
+        """The winning set without the revisits it would add whose innovation is beyond their loops' threshold.
+
+        Where the fence binds, the price of an outlier is small, and a revisit whose loops agree with the map they
+        bend wins on cost: on CSAIL, a group of 10 false loops raised the odometry's error from 8.3 to 102.5 and
+        stayed in (error ratio 5.93), as did a false local loop at a residual of 5.45 against a threshold of 11.4
+        (1.29). A revisit is one hypothesis (the place was seen again), so it is tested whole: its innovation (twice
+        the rise of the plain objective it brings, from the converged solution) must be under its loops' count
+        times the threshold. Those two came to 1.70 and 1.47 times that; on the field's clean graphs (CSAIL, intel,
+        M3500, MIT, KITTI 00 and 05 in 2D) no revisit passes 0.36 times it. Loops alone, one at a time, do not
+        separate: KITTI 00's true loop 3370 -> 2425 has an innovation of 1.47 times the threshold, in a revisit
+        of 21 loops at 0.25 times theirs.
+        """
+        started, out = time.perf_counter(), []
+        for members in revisits([i for i in best.inliers if not accepted[i]]):
+            if time.perf_counter() > deadline:
+                break
+            try:
+                without = solved(best.name, [i for i in best.inliers if i not in members], best.values, TRIAL)
+            except RuntimeError:
+                continue  # nothing else ties some pose: not for this test to judge
+            innovation = 2.0 * (best.objective - without.objective)
+            if innovation > len(members) * t:
+                out.append((members, innovation))
+        if not out:
+            return best
+        attempts["outlying_revisits"] = (
+            "; ".join(f"{len(m)} loops from {min(m)}: {v:.3g} > {len(m) * t:.3g}" for m, v in out)
+            + f" ({time.perf_counter() - started:.2f} s)"
+        )
+        dropped = {i for m, _ in out for i in m}
+        try:
+            return solved(best.name, [i for i in best.inliers if i not in dropped], best.values, max_iterations)
+        except RuntimeError as exc:
+            attempts["outlying_revisits"] += f"; solve without them failed: {first_line(exc)}"
+            return best
+
     def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
         """The held loops added to the live set a chunk at a time, in the order they came, each chunk kept where
         it agrees with the solution with it."""
@@ -540,5 +601,7 @@ def check(
         best = solved(best.name, best.inliers, best.values, max_iterations)
     except RuntimeError as exc:
         attempts["final"] = f"failed: {first_line(exc)}"
+    if t < limit:
+        best = without_outlying_revisits(best)
     return Verdict(best.values, best.inliers, best.d2, t, best.name, float(best.agreeing), attempts,
                    iterations, time.perf_counter() - t0)  # fmt: skip

@@ -2,6 +2,7 @@
 
 import gtsam
 import numpy as np
+import pytest
 
 from benchmarks import pgo
 from factors.builders import between_record, graph_from_records, msg_from_pose3, prior_record
@@ -11,15 +12,16 @@ from tests.conftest import data_file
 
 COV = np.diag([1e-4] * 3 + [1e-2] * 3)
 ODO_COV = np.diag([1e-8] * 3 + [1e-6] * 3)
+LAP_COV = np.diag([1e-4] * 3 + [1e-2] * 3)
 
 
-def lap(n=60, radius=10.0):
-    """Ground truth of one lap, its exact odometry records and the dead-reckoned values."""
+def lap(n=60, radius=10.0, odo=ODO_COV):
+    """Ground truth of one lap, its exact odometry records (covariance ``odo``) and the dead-reckoned values."""
     gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([radius * np.sin(2 * np.pi * i / n),
           radius * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
     base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
     for i in range(1, n):
-        base.append(between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), ODO_COV))
+        base.append(between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), odo))
     values = gtsam.Values()
     for i, T in enumerate(gt):
         values.insert(i, T)
@@ -167,30 +169,28 @@ def test_no_loop_that_agrees_with_the_winning_solution_is_left_out_when_its_grow
     assert v.inliers == list(range(m)), v.attempts
 
 
+def overstated_lap():
+    """80 poses of loose odometry (10 cm a step) and 12 true loops closing the lap, their covariances overstated
+    100 times, so that the fence binds: (ground truth, base, values, the true loops, their clean verdict)."""
+    gt, base, values = lap(80, odo=np.diag([1e-4] * 3 + [1e-2] * 3))
+    rng, true = np.random.default_rng(0), []
+    for k in range(12):
+        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), LAP_COV / 100))
+        z = gt[68 + k].between(gt[k]).compose(noise)
+        true.append(between_record(100 + k, FactorKind.LOOP, 68 + k, k, msg_from_pose3(z), LAP_COV))
+    clean = consistency.check(base, true, [True] * 12, values)
+    assert clean.limit < 22.46  # the fence binds
+    return gt, base, values, true, clean
+
+
 def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation_agrees():
     """Overstated covariances (the fence binds) make the price of an outlier small, and a false loop across a
     stretch of loose odometry lowers the cost as soon as its innovation is under twice the threshold: it bends the
     map to a small residual (intel with 500 random false loops: 11 -> 522, d2 93.9 out and 0.24 in, innovation 3.9
     against a threshold of 3.5, error ratio 1.082). A loop tried alone goes in only with its innovation (twice
     the rise of the plain objective it brings) under the threshold, as a true loop closing a drift has it."""
-    n, rng = 80, np.random.default_rng(0)
-    odo, cov = np.diag([1e-4] * 3 + [1e-2] * 3), np.diag([1e-4] * 3 + [1e-2] * 3)
-    gt = [gtsam.Pose3(gtsam.Rot3.Yaw(2 * np.pi * i / n), np.array([10 * np.sin(2 * np.pi * i / n),
-          10 * (1 - np.cos(2 * np.pi * i / n)), 0.0])) for i in range(n)]  # fmt: skip
-    base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
-    base += [between_record(i, FactorKind.ODOMETRY, i - 1, i, msg_from_pose3(gt[i - 1].between(gt[i])), odo)
-             for i in range(1, n)]  # fmt: skip
-    values = gtsam.Values()
-    for i, T in enumerate(gt):
-        values.insert(i, T)
-    true = []
-    for k in range(12):  # their covariances overstated 100 times
-        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), cov / 100))
-        z = gt[68 + k].between(gt[k]).compose(noise)
-        true.append(between_record(100 + k, FactorKind.LOOP, 68 + k, k, msg_from_pose3(z), cov))
-    clean = consistency.check(base, true, [True] * 12, values)
-    t = clean.limit
-    assert t < 22.46  # the fence binds
+    gt, base, values, true, clean = overstated_lap()
+    t, cov = clean.limit, LAP_COV
     # Two loops 50 -> 30 with tight covariances that contradict each other, so that no solve with both lets
     # either agree and each is tried alone; their offsets sized to a chosen innovation against the clean
     # solution (linearized there).
@@ -215,3 +215,34 @@ def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation
         v = verdict(innovation)
         assert v.inliers == inliers, (innovation, v.attempts)
         assert "trials" in v.attempts
+
+
+def test_where_the_fence_binds_a_revisit_the_check_would_add_needs_its_innovation_within_its_loops_thresholds():
+    """A group of false loops that agree with each other bends the map until each agrees with it, and where the
+    fence binds the price of the outliers is less than the bend (CSAIL: a group of 10 raised the odometry's error
+    from 8.3 to 102.5 and stayed in, error ratio 5.93). Tested whole, a revisit needs its innovation under its
+    loops' count times the threshold; a true one closing a drift has it well under."""
+    gt, base, values, true, clean = overstated_lap()
+    t, cov = clean.limit, LAP_COV
+
+    def group(shift: float) -> list:
+        """10 loops from 50..59 to 25..34, all saying the second stretch sits ``shift`` m further up."""
+        offset = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, shift]))
+        return [between_record(200 + k, FactorKind.LOOP, 50 + k, 25 + k,
+                               msg_from_pose3(gt[50 + k].between(gt[25 + k]).compose(offset)), cov / 10)
+                for k in range(10)]  # fmt: skip
+
+    def objective(records: list) -> float:
+        graph = graph_from_records(records)
+        return graph.error(gtsam.LevenbergMarquardtOptimizer(graph, clean.values).optimize())
+
+    def innovation(shift: float) -> float:  # twice the rise of the objective with the group in
+        return 2.0 * (objective(base + true + group(shift)) - objective(base + true))
+
+    unit = innovation(0.1)
+    accepted, proposed = [True] * 12 + [False] * 10, [False] * 12 + [True] * 10
+    for ratio, inliers in ((1.5, list(range(12))), (0.5, list(range(22)))):
+        shift = 0.1 * np.sqrt(ratio * 10 * t / unit)
+        assert innovation(shift) == pytest.approx(ratio * 10 * t, rel=0.05)
+        v = consistency.check(base, true + group(shift), accepted, values, proposed=proposed)
+        assert v.inliers == inliers, (ratio, v.attempts)
