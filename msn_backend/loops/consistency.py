@@ -61,13 +61,13 @@ INNOVATION_FENCE = 20.0
 of residual d2 (see ``without_outlying`` in :func:`check`)."""
 INNOVATION_ROUNDS = 2
 """Solves of the winning set without the loops whose innovation is beyond that."""
-REVISIT_SPAN = 20
-"""Loops the check would add whose ends both lie within this many keyframe ids of another's ends (the same robots)
-make one revisit, tested whole (see ``without_outlying_revisits`` in :func:`check`)."""
 INNOVATION_SCREEN = 20.0
 """Only loops with a residual above the cap over this get the innovation test (a joint marginal each, 90 ms
 on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is 1 + its chain's uncertainty
 over its own, in one dimension: 2.0 for sphere2500's false one, 1.25-1.45 for sphere_bignoise_vertex3's tail."""
+REVISIT_SPAN = 20
+"""Loops the check would add whose ends both lie within this many keyframe ids of another's ends (the same robots)
+make one revisit, tested whole (see ``without_outlying_revisits`` in :func:`check`)."""
 
 
 @dataclass
@@ -386,9 +386,12 @@ def check(
                 i = group[i]
             return i
 
-        for n, i in enumerate(loops):
-            for j in loops[n + 1 :]:
-                if all(abs(a - b) <= REVISIT_SPAN for a, b in zip(ends[i], ends[j], strict=True)):
+        by_end = sorted(loops, key=lambda i: ends[i])
+        for n, i in enumerate(by_end):  # a sweep along the first end: only neighbours there can chain
+            for j in by_end[n + 1 :]:
+                if ends[j][0] - ends[i][0] > REVISIT_SPAN:
+                    break
+                if abs(ends[j][1] - ends[i][1]) <= REVISIT_SPAN:
                     group[root(i)] = root(j)
         members: dict[int, list[int]] = {}
         for i in loops:
