@@ -12,7 +12,6 @@ from tests.conftest import data_file
 
 COV = np.diag([1e-4] * 3 + [1e-2] * 3)
 ODO_COV = np.diag([1e-8] * 3 + [1e-6] * 3)
-LAP_COV = np.diag([1e-4] * 3 + [1e-2] * 3)
 
 
 def lap(n=60, radius=10.0, odo=ODO_COV):
@@ -172,12 +171,12 @@ def test_no_loop_that_agrees_with_the_winning_solution_is_left_out_when_its_grow
 def overstated_lap():
     """80 poses of loose odometry (10 cm a step) and 12 true loops closing the lap, their covariances overstated
     100 times, so that the fence binds: (ground truth, base, values, the true loops, their clean verdict)."""
-    gt, base, values = lap(80, odo=np.diag([1e-4] * 3 + [1e-2] * 3))
+    gt, base, values = lap(80, odo=COV)
     rng, true = np.random.default_rng(0), []
     for k in range(12):
-        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), LAP_COV / 100))
+        noise = gtsam.Pose3.Expmap(rng.multivariate_normal(np.zeros(6), COV / 100))
         z = gt[68 + k].between(gt[k]).compose(noise)
-        true.append(between_record(100 + k, FactorKind.LOOP, 68 + k, k, msg_from_pose3(z), LAP_COV))
+        true.append(between_record(100 + k, FactorKind.LOOP, 68 + k, k, msg_from_pose3(z), COV))
     clean = consistency.check(base, true, [True] * 12, values)
     assert clean.limit < 22.46  # the fence binds
     return gt, base, values, true, clean
@@ -190,14 +189,14 @@ def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation
     against a threshold of 3.5, error ratio 1.082). A loop tried alone goes in only with its innovation (twice
     the rise of the plain objective it brings) under the threshold, as a true loop closing a drift has it."""
     gt, base, values, true, clean = overstated_lap()
-    t, cov = clean.limit, LAP_COV
+    t = clean.limit
     # Two loops 50 -> 30 with tight covariances that contradict each other, so that no solve with both lets
     # either agree and each is tried alone; their offsets sized to a chosen innovation against the clean
     # solution (linearized there).
     marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
     T_50_30 = clean.values.atPose3(50).between(clean.values.atPose3(30))
     rel = gates.relative_covariance(T_50_30, marginals.jointMarginalCovariance([50, 30]).fullMatrix())
-    tight, up = cov / 10, np.array([0, 0, 0, 0, 1.0, 0])
+    tight, up = COV / 10, np.array([0, 0, 0, 0, 1.0, 0])
 
     def verdict(innovation: float) -> consistency.Verdict:
         step = np.sqrt(innovation / (up @ np.linalg.inv(tight + rel) @ up)) * up
@@ -223,13 +222,13 @@ def test_where_the_fence_binds_a_revisit_the_check_would_add_needs_its_innovatio
     from 8.3 to 102.5 and stayed in, error ratio 5.93). Tested whole, a revisit needs its innovation under its
     loops' count times the threshold; a true one closing a drift has it well under."""
     gt, base, values, true, clean = overstated_lap()
-    t, cov = clean.limit, LAP_COV
+    t = clean.limit
 
     def group(shift: float) -> list:
         """10 loops from 50..59 to 25..34, all saying the second stretch sits ``shift`` m further up."""
         offset = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, shift]))
         return [between_record(200 + k, FactorKind.LOOP, 50 + k, 25 + k,
-                               msg_from_pose3(gt[50 + k].between(gt[25 + k]).compose(offset)), cov / 10)
+                               msg_from_pose3(gt[50 + k].between(gt[25 + k]).compose(offset)), COV / 10)
                 for k in range(10)]  # fmt: skip
 
     def objective(records: list) -> float:
