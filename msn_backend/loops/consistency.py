@@ -67,7 +67,10 @@ on sphere_bignoise_vertex3). A loop's innovation over its residual in the set is
 over its own, in one dimension: 2.0 for sphere2500's false one, 1.25-1.45 for sphere_bignoise_vertex3's tail."""
 REVISIT_SPAN = 20
 """Loops the check would add whose ends both lie within this many keyframe ids of another's ends (the same robots)
-make one revisit, tested whole (see ``without_outlying_revisits`` in :func:`check`)."""
+make one revisit, tested whole (see ``without_outlying_revisits`` in :func:`check`); a loop whose own two ends
+are that close is local (see ``without_outlying_local``)."""
+LOCAL_ROUNDS = 5
+"""Rounds of the local loops' innovation test, each taking out the worst loop of each revisit over the cap."""
 
 
 @dataclass
@@ -374,6 +377,11 @@ def check(
             )
         return best
 
+    def same_place(i: int, j: int) -> bool:
+        """Loops ``i`` and ``j`` have both ends within ``REVISIT_SPAN`` ids of each other's."""
+        a, b = sorted(candidates[i].keys), sorted(candidates[j].keys)
+        return abs(a[0] - b[0]) <= REVISIT_SPAN and abs(a[1] - b[1]) <= REVISIT_SPAN
+
     def revisits(loops: list[int]) -> list[list[int]]:
         """``loops`` grouped into revisits: chained by ends within ``REVISIT_SPAN`` ids of each other's (keys of
         one robot differ by the difference of its keyframe ids; another robot's are far apart)."""
@@ -434,6 +442,64 @@ def check(
         except RuntimeError as exc:
             attempts["outlying_revisits"] += f"; solve without them failed: {first_line(exc)}"
             return best
+
+    def without_outlying_local(best: _Proposal) -> _Proposal:
+        """The winning set without its local loops (ends within ``REVISIT_SPAN`` ids) whose innovation is beyond
+        ``INNOVATION_FENCE`` times the loops' scale, each judged alone: the cap every loop has where the fence
+        does not bind.
+
+        A local loop closes no drift: the odometry between its ends is short and its covariance holds, so its
+        innovation (its disagreement with the set without it) means what it means with honest covariances.
+        Pooled in a revisit it hides, and the gate lets it in on arrival: intel with 100 local false loops kept
+        1504 -> 1506 (two poses said to coincide), 524 -> 526 and 17 -> 19 at innovations of 1.64, 1.18 and
+        0.47 times the threshold (0.19 times in 1504 -> 1506's revisit with nine true loops); together they put
+        17 % on the map's error. M3500 with 500 kept 2685 -> 2701 at 0.46 times it (0.6 %). On the field's clean
+        graphs the true local loops' largest innovation is 0.25 times the threshold (intel, 71 of them; M3500
+        0.10, 656), the cap 0.4 times it. A false loop pulls its true neighbours' innovations up (1504 -> 1507
+        to 0.77 times), so each round takes out only the worst of each revisit. Loops far apart along the chain
+        are left to the revisit test: one closing a drift alone is beyond the threshold itself (KITTI 00's
+        3370 -> 2425, 1.47 times). A joint marginal each screens; a solve without the loop confirms.
+        """
+        cap = INNOVATION_FENCE * t / fence  # t is the fence times the least bent solution's scale
+        started, out = time.perf_counter(), []
+        for _ in range(LOCAL_ROUNDS):
+            local = [i for i in best.inliers if abs(candidates[i].keys[0] - candidates[i].keys[1]) <= REVISIT_SPAN]
+            if not local or time.perf_counter() > deadline:
+                break
+            screened = innovation_d2(best.inliers, best.values, local, deadline)
+            worst: dict[int, tuple[int, float]] = {}  # per revisit: its worst loop confirmed over the cap
+            for members in revisits([i for i, v in screened.items() if v > cap]):
+                for i in sorted(members, key=lambda i: -screened[i]):
+                    if time.perf_counter() > deadline:
+                        break
+                    try:
+                        without = solved(best.name, [j for j in best.inliers if j != i], best.values, TRIAL)
+                    except RuntimeError:
+                        continue  # nothing else ties some pose: not for this test to judge
+                    innovation = 2.0 * (best.objective - without.objective)
+                    if innovation > cap:
+                        worst[min(members)] = (i, innovation)
+                        break
+            if not worst:
+                break
+            out += worst.values()
+            dropped = {i for i, _ in worst.values()}
+            try:
+                fewer = solved(best.name, [i for i in best.inliers if i not in dropped], best.values, max_iterations)
+                # A loop the dropped one had pushed out of its place goes back in once it agrees (intel with 500:
+                # 1504 -> 1507, true, at d2 7.8 beside 1504 -> 1506 and 0.20 without it); the next round tests it.
+                inside = set(fewer.inliers) | dropped
+                back = [j for j, v in enumerate(fewer.d2) if v <= t and j not in inside and any(
+                    same_place(j, i) for i in dropped)]  # fmt: skip
+                best = solved(best.name, sorted(fewer.inliers + back), fewer.values, max_iterations) if back else fewer
+            except RuntimeError as exc:
+                attempts["outlying_local_failed"] = f"solve without {sorted(dropped)} failed: {first_line(exc)}"
+                break
+        if out:
+            attempts["outlying_local"] = (
+                ", ".join(f"{i}: {v:.3g}" for i, v in out) + f" > {cap:.3g} ({time.perf_counter() - started:.2f} s)"
+            )
+        return best
 
     def in_arrival_order(live: list[int], more: list[int]) -> gtsam.Values:
         """The held loops added to the live set a chunk at a time, in the order they came, each chunk kept where
@@ -605,6 +671,6 @@ def check(
     except RuntimeError as exc:
         attempts["final"] = f"failed: {first_line(exc)}"
     if t < limit:
-        best = without_outlying_revisits(best)
+        best = without_outlying_revisits(without_outlying_local(best))
     return Verdict(best.values, best.inliers, best.d2, t, best.name, float(best.agreeing), attempts,
                    iterations, time.perf_counter() - t0)  # fmt: skip

@@ -245,3 +245,32 @@ def test_where_the_fence_binds_a_revisit_the_check_would_add_needs_its_innovatio
         assert innovation(shift) == pytest.approx(ratio * 10 * t, rel=0.05)
         v = consistency.check(base, true + group(shift), accepted, values, proposed=proposed)
         assert v.inliers == inliers, (ratio, v.attempts)
+
+
+def test_where_the_fence_binds_a_local_loop_needs_its_own_innovation_within_the_loops_scale_even_if_live():
+    """A local loop (two poses a few steps apart said to coincide) closes no drift, so its innovation alone says
+    whether it agrees; pooled in a revisit it hides, and the gate lets it in on arrival (intel with 100 local
+    false loops: three accepted live at 0.47-1.64 times the threshold put 17 % on the map's error). Each needs
+    an innovation under ``INNOVATION_FENCE`` times the loops' scale, live or not."""
+    gt, base, values, true, clean = overstated_lap()
+    t = clean.limit
+    cap = consistency.INNOVATION_FENCE * t / 50.0  # the check's default fence
+    marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
+    T_40_43 = clean.values.atPose3(40).between(clean.values.atPose3(43))
+    rel = gates.relative_covariance(T_40_43, marginals.jointMarginalCovariance([40, 43]).fullMatrix())
+    up = np.array([0, 0, 0, 0, 0, 1.0])
+
+    # A gross false loop held for the check (a clean live set that all agrees has nothing to settle).
+    held = loop(300, 70, 20, gt[70].between(gt[20]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([3.0, 0.0, 0.0]))))
+
+    def verdict(innovation: float) -> consistency.Verdict:
+        step = np.sqrt(innovation / (up @ np.linalg.inv(COV + rel) @ up)) * up
+        z = msg_from_pose3(T_40_43.compose(gtsam.Pose3.Expmap(step)))
+        local = between_record(200, FactorKind.LOOP, 40, 43, z, COV)
+        return consistency.check(base, true + [local, held], [True] * 13 + [False], values, [False] * 13 + [True])
+
+    for innovation, inliers in ((1.5 * cap, list(range(12))), (0.5 * cap, list(range(13)))):
+        assert 0.5 * cap < t  # both under the threshold the loops' residuals are held to
+        v = verdict(innovation)
+        assert v.inliers == inliers, (innovation, v.attempts)
+    assert "outlying_local" in verdict(1.5 * cap).attempts
