@@ -190,19 +190,19 @@ def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation
     the rise of the plain objective it brings) under the threshold, as a true loop closing a drift has it."""
     gt, base, values, true, clean = overstated_lap()
     t = clean.limit
-    # Two loops 50 -> 30 with tight covariances that contradict each other, so that no solve with both lets
+    # Two loops 60 -> 30 with tight covariances that contradict each other, so that no solve with both lets
     # either agree and each is tried alone; their offsets sized to a chosen innovation against the clean
-    # solution (linearized there).
+    # solution (linearized there). Their ends are 30 poses apart: not a local loop, which is judged alone.
     marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
-    T_50_30 = clean.values.atPose3(50).between(clean.values.atPose3(30))
-    rel = gates.relative_covariance(T_50_30, marginals.jointMarginalCovariance([50, 30]).fullMatrix())
+    T_60_30 = clean.values.atPose3(60).between(clean.values.atPose3(30))
+    rel = gates.relative_covariance(T_60_30, marginals.jointMarginalCovariance([60, 30]).fullMatrix())
     tight, up = COV / 10, np.array([0, 0, 0, 0, 1.0, 0])
 
     def verdict(innovation: float) -> consistency.Verdict:
         step = np.sqrt(innovation / (up @ np.linalg.inv(tight + rel) @ up)) * up
         pair = [
             between_record(
-                200 + j, FactorKind.LOOP, 50, 30, msg_from_pose3(T_50_30.compose(gtsam.Pose3.Expmap(x))), tight
+                200 + j, FactorKind.LOOP, 60, 30, msg_from_pose3(T_60_30.compose(gtsam.Pose3.Expmap(x))), tight
             )  # fmt: skip
             for j, x in enumerate((step, -1.3 * step))
         ]
