@@ -455,10 +455,11 @@ def check(
         0.47 times the threshold (0.19 times in 1504 -> 1506's revisit with nine true loops); together they put
         17 % on the map's error. M3500 with 500 kept 2685 -> 2701 at 0.46 times it (0.6 %). On the field's clean
         graphs the true local loops' largest innovation is 0.25 times the threshold (intel, 71 of them; M3500
-        0.10, 656), the cap 0.4 times it. A false loop pulls its true neighbours' innovations up (1504 -> 1507
-        to 0.77 times), so each round takes out only the worst of each revisit. Loops far apart along the chain
-        are left to the revisit test: one closing a drift alone is beyond the threshold itself (KITTI 00's
-        3370 -> 2425, 1.47 times). A joint marginal each screens; a solve without the loop confirms.
+        0.10, 656), the cap 0.4 times it (with the default fence). A false loop pulls its true neighbours'
+        innovations up (1504 -> 1507 to 0.77 times), so each round takes out only the worst of each revisit.
+        Loops far apart along the chain are left to the revisit test: one closing a drift alone is beyond the
+        threshold itself (KITTI 00's 3370 -> 2425, 1.47 times). A joint marginal each screens; a solve without
+        the loop confirms.
         """
         cap = INNOVATION_FENCE * t / fence  # t is the fence times the least bent solution's scale
         started, out = time.perf_counter(), []

@@ -269,8 +269,8 @@ def test_where_the_fence_binds_a_local_loop_needs_its_own_innovation_within_the_
         local = between_record(200, FactorKind.LOOP, 40, 43, z, COV)
         return consistency.check(base, true + [local, held], [True] * 13 + [False], values, [False] * 13 + [True])
 
+    assert 1.5 * cap < t  # both under the threshold the loops' residuals are held to
     for innovation, inliers in ((1.5 * cap, list(range(12))), (0.5 * cap, list(range(13)))):
-        assert 0.5 * cap < t  # both under the threshold the loops' residuals are held to
         v = verdict(innovation)
         assert v.inliers == inliers, (innovation, v.attempts)
     assert "outlying_local" in verdict(1.5 * cap).attempts
