@@ -104,8 +104,11 @@ def test_any_port_is_picked_and_said(tmp_path):
 def test_ctrl_c_on_a_stream_exits_130_quietly_and_says_what_was_acknowledged(backend_process):
     backend = backend_process()
     graph = data_file("posegraphs/sphere2500/sphere2500.g2o")
+    # As from a terminal: a runner started in the background (``make test &``) ignores SIGINT, its children inherit
+    # that, and Python then leaves Ctrl-C ignored (as a nohup'd front-end should).
     proc = subprocess.Popen([*FRONTEND, "graph", str(graph), "--connect", backend.endpoint, "--rate", "100"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         time.sleep(4.0)  # well into the stream (2500 poses at 100 per second)
         os.kill(proc.pid, signal.SIGINT)
