@@ -377,15 +377,34 @@ def check(
             )
         return best
 
+    def ends_of(i: int) -> tuple[int, int]:
+        """Loop ``i``'s keys, lower first (keys of one robot differ by the difference of its keyframe ids; another
+        robot's are far apart)."""
+        a, b = candidates[i].keys
+        return (a, b) if a <= b else (b, a)
+
     def same_place(i: int, j: int) -> bool:
         """Loops ``i`` and ``j`` have both ends within ``REVISIT_SPAN`` ids of each other's."""
-        a, b = sorted(candidates[i].keys), sorted(candidates[j].keys)
-        return abs(a[0] - b[0]) <= REVISIT_SPAN and abs(a[1] - b[1]) <= REVISIT_SPAN
+        (a0, a1), (b0, b1) = ends_of(i), ends_of(j)
+        return abs(a0 - b0) <= REVISIT_SPAN and abs(a1 - b1) <= REVISIT_SPAN
+
+    def is_local(i: int) -> bool:
+        """Loop ``i``'s own two ends lie within ``REVISIT_SPAN`` ids of each other."""
+        a, b = ends_of(i)
+        return b - a <= REVISIT_SPAN
+
+    def leave_out(best: _Proposal, members: list[int]) -> float | None:
+        """The innovation of ``members`` in ``best``: twice the fall of the plain objective without them, from
+        the converged solution; None where the solve without them fails (nothing else ties some pose)."""
+        try:
+            without = solved(best.name, [i for i in best.inliers if i not in members], best.values, TRIAL)
+        except RuntimeError:
+            return None
+        return 2.0 * (best.objective - without.objective)
 
     def revisits(loops: list[int]) -> list[list[int]]:
-        """``loops`` grouped into revisits: chained by ends within ``REVISIT_SPAN`` ids of each other's (keys of
-        one robot differ by the difference of its keyframe ids; another robot's are far apart)."""
-        ends = {i: tuple(sorted(candidates[i].keys)) for i in loops}
+        """``loops`` grouped into revisits: chained by ends within ``REVISIT_SPAN`` ids of each other's."""
+        ends = {i: ends_of(i) for i in loops}
         group = {i: i for i in loops}
 
         def root(i: int) -> int:
@@ -423,12 +442,8 @@ def check(
         for members in revisits([i for i in best.inliers if not accepted[i]]):
             if time.perf_counter() > deadline:
                 break
-            try:
-                without = solved(best.name, [i for i in best.inliers if i not in members], best.values, TRIAL)
-            except RuntimeError:
-                continue  # nothing else ties some pose: not for this test to judge
-            innovation = 2.0 * (best.objective - without.objective)
-            if innovation > len(members) * t:
+            innovation = leave_out(best, members)
+            if innovation is not None and innovation > len(members) * t:
                 out.append((members, innovation))
         if not out:
             return best
@@ -464,7 +479,7 @@ def check(
         cap = INNOVATION_FENCE * t / fence  # t is the fence times the least bent solution's scale
         started, out = time.perf_counter(), []
         for _ in range(LOCAL_ROUNDS):
-            local = [i for i in best.inliers if abs(candidates[i].keys[0] - candidates[i].keys[1]) <= REVISIT_SPAN]
+            local = [i for i in best.inliers if is_local(i)]
             if not local or time.perf_counter() > deadline:
                 break
             screened = innovation_d2(best.inliers, best.values, local, deadline)
@@ -473,12 +488,8 @@ def check(
                 for i in sorted(members, key=lambda i: -screened[i]):
                     if time.perf_counter() > deadline:
                         break
-                    try:
-                        without = solved(best.name, [j for j in best.inliers if j != i], best.values, TRIAL)
-                    except RuntimeError:
-                        continue  # nothing else ties some pose: not for this test to judge
-                    innovation = 2.0 * (best.objective - without.objective)
-                    if innovation > cap:
+                    innovation = leave_out(best, [i])
+                    if innovation is not None and innovation > cap:
                         worst[min(members)] = (i, innovation)
                         break
             if not worst:
