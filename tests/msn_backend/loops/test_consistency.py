@@ -182,6 +182,16 @@ def overstated_lap():
     return gt, base, values, true, clean
 
 
+def sized_offset(records: list, solution: gtsam.Values, a: int, b: int, cov: np.ndarray, direction: np.ndarray):
+    """The estimated T_a_b, and a function from an innovation to the tangent step along ``direction`` that gives a
+    loop a -> b of covariance ``cov`` that innovation against ``solution`` of ``records`` (linearized there)."""
+    marginals = gtsam.Marginals(graph_from_records(records), solution)
+    T_a_b = solution.atPose3(a).between(solution.atPose3(b))
+    rel = gates.relative_covariance(T_a_b, marginals.jointMarginalCovariance([a, b]).fullMatrix())
+    unit = direction @ np.linalg.inv(cov + rel) @ direction
+    return T_a_b, lambda innovation: np.sqrt(innovation / unit) * direction
+
+
 def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation_agrees():
     """Overstated covariances (the fence binds) make the price of an outlier small, and a false loop across a
     stretch of loose odometry lowers the cost as soon as its innovation is under twice the threshold: it bends the
@@ -193,13 +203,11 @@ def test_where_the_fence_binds_a_loop_tried_alone_goes_in_only_if_its_innovation
     # Two loops 60 -> 30 with tight covariances that contradict each other, so that no solve with both lets
     # either agree and each is tried alone; their offsets sized to a chosen innovation against the clean
     # solution (linearized there). Their ends are 30 poses apart: not a local loop, which is judged alone.
-    marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
-    T_60_30 = clean.values.atPose3(60).between(clean.values.atPose3(30))
-    rel = gates.relative_covariance(T_60_30, marginals.jointMarginalCovariance([60, 30]).fullMatrix())
-    tight, up = COV / 10, np.array([0, 0, 0, 0, 1.0, 0])
+    tight = COV / 10
+    T_60_30, offset = sized_offset(base + true, clean.values, 60, 30, tight, np.array([0, 0, 0, 0, 1.0, 0]))
 
     def verdict(innovation: float) -> consistency.Verdict:
-        step = np.sqrt(innovation / (up @ np.linalg.inv(tight + rel) @ up)) * up
+        step = offset(innovation)
         pair = [
             between_record(
                 200 + j, FactorKind.LOOP, 60, 30, msg_from_pose3(T_60_30.compose(gtsam.Pose3.Expmap(x))), tight
@@ -255,17 +263,13 @@ def test_where_the_fence_binds_a_local_loop_needs_its_own_innovation_within_the_
     gt, base, values, true, clean = overstated_lap()
     t = clean.limit
     cap = consistency.INNOVATION_FENCE * t / 50.0  # the check's default fence
-    marginals = gtsam.Marginals(graph_from_records(base + true), clean.values)
-    T_40_43 = clean.values.atPose3(40).between(clean.values.atPose3(43))
-    rel = gates.relative_covariance(T_40_43, marginals.jointMarginalCovariance([40, 43]).fullMatrix())
-    up = np.array([0, 0, 0, 0, 0, 1.0])
+    T_40_43, offset = sized_offset(base + true, clean.values, 40, 43, COV, np.array([0, 0, 0, 0, 0, 1.0]))
 
     # A gross false loop held for the check (a clean live set that all agrees has nothing to settle).
     held = loop(300, 70, 20, gt[70].between(gt[20]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([3.0, 0.0, 0.0]))))
 
     def verdict(innovation: float) -> consistency.Verdict:
-        step = np.sqrt(innovation / (up @ np.linalg.inv(COV + rel) @ up)) * up
-        z = msg_from_pose3(T_40_43.compose(gtsam.Pose3.Expmap(step)))
+        z = msg_from_pose3(T_40_43.compose(gtsam.Pose3.Expmap(offset(innovation))))
         local = between_record(200, FactorKind.LOOP, 40, 43, z, COV)
         return consistency.check(base, true + [local, held], [True] * 13 + [False], values, [False] * 13 + [True])
 
