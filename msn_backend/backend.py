@@ -848,7 +848,9 @@ class Backend:
                 if reply is not None:
                     with self.stats.chore("refinement_reply"):
                         self._handle_reply(reply)
-            if not self._worker.busy and self.schedule.start_due(now, self.stats.loops_since_refinement):
+            if not self._worker.busy and self.schedule.start_due(
+                now, self.stats.loops_since_refinement, self.stats.updates
+            ):
                 with self.stats.chore("refinement_request"):
                     self._start_refinement()
         except RuntimeError as exc:
@@ -898,7 +900,7 @@ class Backend:
         else:
             base, candidates, accepted, proposed, self._check_ids = check
             self._worker.submit(base, self.core.estimate(), init, candidates, accepted, proposed, self._check_params())
-        self.schedule.started(time.perf_counter())
+        self.schedule.started(time.perf_counter(), self.stats.updates)
         self.stats.loops_since_refinement = 0
         self.stats.refinements_started += 1
 

@@ -114,7 +114,12 @@ class RefinementConfig:
     )
     max_iterations: int = doc(100, "Levenberg-Marquardt iteration limit.")
     relative_error_tol: float = doc(1e-7, "Levenberg-Marquardt relative error tolerance.")
-    min_interval_s: float = doc(2.0, "At most one refinement is started per this many seconds.")
+    min_interval_s: float = doc(2.0, "At most one refinement is started per this many seconds...")
+    min_interval_updates: int = doc(
+        100,
+        "... or per this many graph updates, whichever comes first (both back off alike): a replay faster than real"
+        " time gets its checks as a robot does, per measurement; 0: seconds only.",
+    )
     backoff: float = doc(
         2.0, "A refinement that improves nothing multiplies the wait before the next by this (one applied resets it)."
     )

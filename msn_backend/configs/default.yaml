@@ -49,8 +49,11 @@ refinement:
   max_iterations: 100
   # Levenberg-Marquardt relative error tolerance.
   relative_error_tol: 1.0e-07
-  # At most one refinement is started per this many seconds.
+  # At most one refinement is started per this many seconds...
   min_interval_s: 2.0
+  # ... or per this many graph updates, whichever comes first (both back off alike): a replay faster than real
+  # time gets its checks as a robot does, per measurement; 0: seconds only.
+  min_interval_updates: 100
   # A refinement that improves nothing multiplies the wait before the next by this (one applied resets it).
   backoff: 2.0
   # Upper bound of the backed-off wait between background refinements.
