@@ -54,5 +54,5 @@ class RefinementSchedule:
         """iSAM2 usually tracks the optimum: wait longer while refinements find nothing, so the worker does not
         take a core from the incremental path for nothing; an applied one resets the wait."""
         c = self.cfg
-        most = c.max_interval_s / c.min_interval_s if c.min_interval_s > 0 else math.inf
+        most = c.max_interval_s / c.min_interval_s if c.min_interval_s > 0 else 1.0  # no wait: none to stretch
         self.stretch = 1.0 if applied else max(1.0, min(self.stretch * c.backoff, most))
