@@ -33,6 +33,12 @@ REGATE_FACTOR = 2.0
 CHAIN_MARGIN = 4.0
 """The odometry chain's bound refuses a loop outright only this far beyond the gate (it is linearized at the
 composed odometry, not at the estimate)."""
+CHAIN_EXACT_SPAN = 20
+"""Over at most this many keyframes the chain's bound refuses a loop without :data:`CHAIN_MARGIN`: a few steps of
+composed odometry linearize as well as the estimate does, while an estimate that false loops have bent inflates the
+joint marginal there. With 500 local false loops on M3500 and intel, 17 and 16 of them (and no true loop) were
+over the gate by the chain yet under it by the joint marginal (whose d2 was up to 50 times smaller), and the
+joint marginals of the others cost the slowest updates 10-64 ms each."""
 
 
 class LoopSource(enum.StrEnum):
@@ -446,14 +452,15 @@ class LoopCloser:
             return True
         if chain is not None:
             d2 = chain_d2
-            if d2 > CHAIN_MARGIN * limit:
+            span = abs(o.id_new - o.id_old)
+            margin = 1.0 if span <= CHAIN_EXACT_SPAN else CHAIN_MARGIN
+            if d2 > margin * limit:
                 reason = (
-                    f"d2 {d2:.1f} > {CHAIN_MARGIN:g} x {limit:.1f} against the current estimate even"
+                    f"d2 {d2:.1f} > {margin:g} x {limit:.1f} against the current estimate even"
                     " with the odometry chain's uncertainty"
                 )
                 lp.decide(LoopStatus.REJECTED, LoopLayer.MAHALANOBIS, reason)
                 return True
-            span = abs(o.id_new - o.id_old)
             if 0 < self.cfg.joint_gate_max_span < span:
                 # Far apart along one chain: the joint marginal costs a path through the Bayes tree (up to half a
                 # second on sphere2500), and the loop waits for PCM and the consistency check either way.

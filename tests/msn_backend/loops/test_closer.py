@@ -98,6 +98,34 @@ def test_a_loop_50_m_wrong_is_rejected_and_the_estimate_is_unchanged(gated):
     assert len(rejected) == 1 and rejected[0].details["layer"] == "mahalanobis"
 
 
+def test_a_local_loop_over_the_gate_even_with_the_chains_uncertainty_is_refused_without_a_joint_marginal(gated):
+    """Over a few keyframes the odometry chain bounds the relative uncertainty as well as the estimate does, and
+    where false loops bent the estimate its joint marginal is the looser of the two (M3500 and intel with 500
+    local false loops: 17 and 16 of them over the gate by the chain, under it by the joint marginal). So a local
+    loop over the gate by the chain is refused at once; a longer one keeps the margin and gets its marginal."""
+    from msn_backend.loops import gates
+    from msn_backend.loops.closer import CHAIN_EXACT_SPAN, CHAIN_MARGIN
+
+    gated.loops.noise_scale = False  # a fixed threshold: the chi-square quantile itself
+    limit = gates.chi2_threshold(gated.loops.mahalanobis_p)
+    gt = circle()
+    rng = np.random.default_rng(3)
+    loops = {}
+    for n, i in enumerate(range(16, 80, 4)):  # wrong by 0.1-1.6 m sideways, local (6) and longer (30) alternately
+        j = i - (6 if n % 2 == 0 else min(30, i))
+        wrong = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.1 * (n + 1), 0.0])).compose(gt[i].between(gt[j]))
+        loops[i] = [(j, noisy(wrong, LOOP_SIGMA, rng), LOOP_SIGMA)]
+    backend = stream(gated, gt, loops)
+    between = [lp for lp in backend.loops.loops if limit < lp.numbers["chain_d2"] <= CHAIN_MARGIN * limit]
+    local = [lp for lp in between if abs(lp.id_from - lp.id_to) <= CHAIN_EXACT_SPAN]
+    longer = [lp for lp in between if abs(lp.id_from - lp.id_to) > CHAIN_EXACT_SPAN]
+    assert local and longer, sorted((abs(lp.id_from - lp.id_to), lp.numbers["chain_d2"]) for lp in backend.loops.loops)
+    for lp in local:
+        assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.MAHALANOBIS
+        assert "mahalanobis_d2" not in lp.numbers and "odometry chain" in lp.reason
+    assert all("mahalanobis_d2" in lp.numbers for lp in longer)
+
+
 def test_a_consistent_set_of_true_loops_is_all_accepted(gated):
     gt = circle()
     backend = run(gated, gt, true_loops(gt, np.random.default_rng(5)))
