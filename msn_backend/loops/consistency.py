@@ -649,7 +649,11 @@ def check(
         best = with_agreeing(best)
     # Trials: a loop the layers let through that no proposal could agree with may close a drift alone (its
     # residual left out is its whole innovation, and DCS ignores it). Each goes in if the cost falls with it.
-    trials = sorted((i for i in more if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]
+    # With honest covariances the live graph's loops too: a proposal keeps only what is under the threshold, and
+    # sphere_bignoise_vertex3's chi-square tail was live, left out and never tried (3 of 6,448 retracted in one
+    # run of bench pgo, file error 1.0012 times the best known; 1.01 to 1.04 times the threshold at that optimum).
+    tried_too = set(more) | ({i for i, a in enumerate(accepted) if a} if t >= limit else set())
+    trials = sorted((i for i in tried_too if best.d2[i] > t), key=lambda i: best.d2[i])[:ADD_TRIALS]
     # Once in, a loop counts at its residual as long as that is under the outlier's price: with honest
     # covariances (the fence does not bind) that is what truncated least squares keeps. The quantile alone
     # leaves out N (1 - p) true loops of N by chance: 6 of sphere_bignoise_vertex3's 6,448 (d2 1,908-2,279 at

@@ -76,11 +76,13 @@ def test_a_clean_graph_keeps_every_loop_and_ends_below_the_basin_its_vertices_le
     assert result["file_error"] <= 1.001 * result["batch_error"]
 
 
-def test_with_honest_covariances_a_loop_in_the_chi_square_tail_that_lowers_the_cost_is_kept():
+@pytest.mark.parametrize("live", [False, True], ids=["held", "live"])
+def test_with_honest_covariances_a_loop_in_the_chi_square_tail_that_lowers_the_cost_is_kept(live):
     """The quantile alone leaves N (1 - p) true loops of N out by chance (6 of sphere_bignoise_vertex3's 6,448).
     Once in, a loop counts at its residual while that is under the outlier's price, as truncated least squares
     has it: here one loop closes four odometry steps whose uncertainty is a quarter of its own, its residual
-    once in is 1.15 times the threshold, and the cost with it is lower."""
+    once in is 1.15 times the threshold, and the cost with it is lower. Whether the live graph has it (every
+    proposal leaves it out: it is over the threshold) or it was held."""
     odo, own = np.diag([1e-8] * 3 + [1e-2] * 3), np.diag([4e-8] * 3 + [0.16] * 3)
     gt = [gtsam.Pose3(gtsam.Rot3(), np.array([float(i), 0.0, 0.0])) for i in range(5)]
     base = [prior_record(0, 0, msg_from_pose3(gt[0]), np.eye(6) * 1e-12)]
@@ -92,7 +94,7 @@ def test_with_honest_covariances_a_loop_in_the_chi_square_tail_that_lowers_the_c
     limit = 22.46
     offset = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, np.sqrt(1.8 * limit * 0.16), 0.0]))  # d2 1.8 limit, left out
     tail = between_record(10, FactorKind.LOOP, 4, 0, msg_from_pose3(gt[4].between(gt[0]).compose(offset)), own)
-    v = consistency.check(base, [tail], [False], values, proposed=[True], limit=limit, fence=0.0)
+    v = consistency.check(base, [tail], [live], values, proposed=[not live], limit=limit, fence=0.0)
     assert v.inliers == [0], v.attempts
     assert limit < v.d2[0] <= consistency.OUTLIER_COST * limit
 
