@@ -390,10 +390,11 @@ def refine_checked(
             )
         except RuntimeError as exc:
             log.info("the check's chordal start failed: %s", first_line(exc))
+    loop_free = tree_values(base, tree_seeds(base, initial), initial)
     try:
         v = consistency.check(
             base, candidates, accepted, initial, proposed, phi, limit, fence, max_iterations, relative_error_tol,
-            budget_s, all_starts,
+            budget_s, all_starts, loop_free,
         )  # fmt: skip
     except consistency.ConsistencyError as exc:
         return RefineOutcome(None, initial_error, initial_error, "", {}, 0, time.perf_counter() - t0, str(exc))

@@ -210,6 +210,7 @@ def check(
     relative_error_tol: float = 1e-7,
     budget_s: float = float("inf"),
     all_starts: dict[str, gtsam.Values] | None = None,
+    loop_free: gtsam.Values | None = None,
 ) -> Verdict:
     """Classify ``candidates`` (loop records) against ``base`` (everything else) and each other.
 
@@ -226,6 +227,9 @@ def check(
     ``all_starts``: more starts for the solve of all candidates (by name; the final check passes the chordal
     relaxation: a graph whose live map is mostly odometry, a fast stream of GTSAM's sphere_bignoise_vertex3,
     leaves LM from the estimate in a basin where 76 true loops disagree).
+    ``loop_free``: where the loop-free optimum's solve starts (the caller composes the odometry along a spanning
+    tree of ``base``: the optimum itself where ``base`` is a tree); ``initial`` without it. LM from an estimate
+    the loops have bent unbends it slowly: 100 iterations and 31 s of a 120 s budget on GTSAM's w20000.
     Raises :class:`ConsistencyError` when no proposal could be solved.
     """
     t0 = time.perf_counter()
@@ -548,7 +552,7 @@ def check(
     robust = base + [msgspec.structs.replace(r, kernel=RobustKernelKind.DCS, kernel_param=phi) for r in candidates]
     attempt("robust_estimate", lambda: lm_of(robust, initial, START))
     # The loop-free optimum: where the odometry alone puts every pose (a tree solves exactly).
-    attempt("robust_odometry", lambda: lm_of(robust, lm_of(base, initial), START))
+    attempt("robust_odometry", lambda: lm_of(robust, lm_of(base, initial if loop_free is None else loop_free), START))
     # Every loop at once, each with the weight it was sent with: the majority pulls the solution its way, which is
     # how true loops refused against a map that a false one had bent (the gate refuses them all then) win back.
     attempt("all", lambda: lm_of(base + candidates, initial, START))

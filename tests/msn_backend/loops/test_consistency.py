@@ -280,3 +280,29 @@ def test_where_the_fence_binds_a_local_loop_needs_its_own_innovation_within_the_
         v = verdict(innovation)
         assert v.inliers == inliers, (innovation, v.attempts)
     assert "outlying_local" in verdict(1.5 * cap).attempts
+
+
+def test_the_checks_loop_free_solve_starts_at_the_odometrys_own_optimum(monkeypatch):
+    """The robust start from the loop-free optimum: LM from an estimate that loops have bent unbends it slowly
+    (100 iterations, 31 s of the check's 120 s on GTSAM's w20000), while the odometry composed along a spanning
+    tree is that optimum where the base is a tree."""
+    from msn_backend.graph.refine import refine_checked
+
+    gt, base, values = lap()
+    bent = gtsam.Values()
+    for k in range(60):  # a map pulled by a false loop: every pose off its odometry
+        bent.insert(k, gt[k].compose(gtsam.Pose3(gtsam.Rot3.Yaw(0.01 * k), np.array([0.02 * k, 0.0, 0.0]))))
+    loops = [loop(100 + k, 55 + k, k, gt[55 + k].between(gt[k])) for k in range(5)]
+    base_only, starts = graph_from_records(base), []
+    real = consistency.lm
+
+    def lm(graph, initial, *args, **kwargs):
+        if graph.size() == base_only.size():
+            starts.append(base_only.error(initial))
+        return real(graph, initial, *args, **kwargs)
+
+    monkeypatch.setattr(consistency, "lm", lm)
+    live = [True, True, False, False, False]  # the live set has loops: its solve is not the loop-free one
+    out = refine_checked(base, loops, live, [not a for a in live], bent, 1.0, 22.46, 50.0)
+    assert len(starts) == 1 and starts[0] < 1e-9 < base_only.error(bent), starts
+    assert out.inliers == list(range(5)), out.attempts
