@@ -347,12 +347,20 @@ def refine_graph(
         attempts[name] = f"{err:.9g}{note}" + (f" (cut at the budget after {iters} iterations)" if cut else "")
         attempts[name] += f" (screened at {SCREEN_TOL:g})" if screened and not cut else ""
         if best is None or err < best[0]:
-            best = (err, result, name, iters)
+            best = (err, result, name, iters, cut)
     if best is None:
         return RefineOutcome(
             None, initial_error, initial_error, "", attempts, 0, time.perf_counter() - t0, "all initializations failed"
         )
-    return RefineOutcome(best[1], initial_error, best[0], best[2], attempts, best[3], time.perf_counter() - t0)
+    err, result, name, iters, cut = best
+    if cut:
+        # The winner runs on past the budget: its values re-seed the live graph, whose estimate is one Gauss-Newton
+        # step from them, and from a solve cut short that step can go far (GTSAM's w20000: the tree start, cut at
+        # 340.5, re-seeded to an estimate at 57,977).
+        result, more, _ = _lm(graph, result, max_iterations, relative_error_tol)
+        iters, err = iters + more, graph.error(result)
+        attempts[name] += f"; {more} more iterations past it: {err:.9g}"
+    return RefineOutcome(result, initial_error, err, name, attempts, iters, time.perf_counter() - t0)
 
 
 def refine_checked(

@@ -241,11 +241,17 @@ def check(
     # loop's robust kernel is the live graph's insurance, not part of the question which loops are right.
     candidates = [msgspec.structs.replace(r, kernel=RobustKernelKind.NONE, kernel_param=0.0) for r in candidates]
 
-    def lm_of(records: list[FactorRecord], start: gtsam.Values, cap: int = max_iterations) -> gtsam.Values:
+    def lm_of(
+        records: list[FactorRecord], start: gtsam.Values, cap: int = max_iterations, finish: bool = False
+    ) -> gtsam.Values:
+        """``finish``: the winner's solve, which runs past the budget: its values re-seed the live graph, whose
+        estimate is then one Gauss-Newton step from them, and from a solve cut short that step can go far
+        (GTSAM's w20000: a check's solution at 20.7 re-seeded to an estimate at 32,650)."""
         nonlocal iterations
-        if time.perf_counter() > deadline:
+        if time.perf_counter() > deadline and not finish:
             raise RuntimeError("skipped: out of the check's time budget")
-        values, n = lm(graph_from_records(records), start, min(cap, max_iterations), relative_error_tol, deadline)
+        until = float("inf") if finish else deadline
+        values, n = lm(graph_from_records(records), start, min(cap, max_iterations), relative_error_tol, until)
         iterations += n
         return values
 
@@ -564,8 +570,10 @@ def check(
     # judged by its own spread it would pass them all.
     t = min(threshold(d2, limit, fence) for _, _, d2 in starts)
 
-    def solved(name: str, inliers: list[int], start: gtsam.Values, cap: int = PROPOSAL) -> _Proposal:
-        values = lm_of(base + [candidates[i] for i in inliers], start, cap)
+    def solved(
+        name: str, inliers: list[int], start: gtsam.Values, cap: int = PROPOSAL, finish: bool = False
+    ) -> _Proposal:
+        values = lm_of(base + [candidates[i] for i in inliers], start, cap, finish)
         residual = residuals(values)
         d2 = innovations(inliers, values, residual, t)
         return _Proposal(name, inliers, values, d2, t, base_graph.error(values), residual)
@@ -687,7 +695,7 @@ def check(
     if trials:
         attempts["trials"] = f"{len(trials)} loops tried one by one ({time.perf_counter() - started:.2f} s)"
     try:  # the winner's solve to convergence (a proposal's solves stop early: they only compare)
-        best = solved(best.name, best.inliers, best.values, max_iterations)
+        best = solved(best.name, best.inliers, best.values, max_iterations, finish=True)
     except RuntimeError as exc:
         attempts["final"] = f"failed: {first_line(exc)}"
     if t < limit:

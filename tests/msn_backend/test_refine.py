@@ -224,3 +224,30 @@ def test_a_planar_graph_streams_without_recoveries(cfg):
     assert result["recoveries"] == 0
     assert "raw_isam2_failed" not in result
     assert result["error_ratio"] <= 1.0 + 1e-6
+
+
+def test_a_winning_start_cut_at_the_budget_runs_on_to_convergence(cfg, monkeypatch):
+    """Its values re-seed the live graph, whose estimate is one Gauss-Newton step from them: from a solve cut
+    short that step can go far (w20000's tree start, cut at 340.5, re-seeded to an estimate at 57,977)."""
+    from msn_backend.graph import refine as refine_module
+
+    backend = _streamed(cfg, SMALL_GRID)
+    records = backend.core.measured_records()
+    keys, rows = pose_rows(backend.core.estimate())
+    q = np.random.default_rng(3).normal(size=(len(keys), 4))  # LM from here ends in a poor local minimum
+    rows[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    scrambled = arrays_to_values(keys, rows)
+    best = refine(records, scrambled, Initialization.BEST, 100, 1e-9, Starts(records)).final_error
+    real = refine_module._lm
+
+    def lm(graph, initial, max_iterations, rel_tol, deadline=float("inf")):
+        if deadline < float("inf"):  # a start under the budget: the budget runs out after one iteration
+            values, n, _ = real(graph, initial, 1, rel_tol)
+            return values, n, True
+        return real(graph, initial, max_iterations, rel_tol)
+
+    monkeypatch.setattr(refine_module, "_lm", lm)
+    out = refine(records, scrambled, Initialization.BEST, 100, 1e-9, Starts(records, budget_s=60.0))
+    assert "cut at the budget" in out.attempts[out.initialization], out.attempts
+    assert "more iterations past it" in out.attempts[out.initialization]
+    assert out.final_error == pytest.approx(best, rel=1e-6)
