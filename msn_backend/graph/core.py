@@ -117,6 +117,7 @@ class GraphCore:
         # Poses asked for since the estimate last changed: one update's loops share their newer end, and the gate,
         # the post-check and the outputs each ask for it. Cleared wherever _fresh is.
         self._poses: dict[int, gtsam.Pose3] = {}
+        self._pinned: gtsam.Values | None = None  # see _pin_if_better
         # The reorder rule (see _reorder_due): re-eliminations right after the last rebuild, and the excess since.
         self._baseline: list[int] = []
         self._excess = 0.0
@@ -149,6 +150,8 @@ class GraphCore:
         T = self._poses.get(key)
         if T is not None:
             return T
+        if self._pinned is not None:
+            return self._pinned.atPose3(key)
         theta = self._fresh.get(key) if len(self._fresh) <= MARGINAL_MAX_NEW_KEYS else None
         if theta is None:
             T = self._isam.calculateEstimatePose3(key)
@@ -210,6 +213,8 @@ class GraphCore:
         return self.measured_graph().error(self.estimate() if values is None else values)
 
     def estimate(self) -> gtsam.Values:
+        if self._pinned is not None:
+            return gtsam.Values(self._pinned)
         return self._isam.calculateEstimate()
 
     @property
@@ -257,7 +262,7 @@ class GraphCore:
         slots_to_remove = [self._slot[rid] for rid in remove]
         recoveries: list[int] = []
         reeliminated = 0
-        self._fresh, self._poses = {}, {}
+        self._fresh, self._poses, self._pinned = {}, {}, None
         try:
             result = self._isam.update(graph, values, slots_to_remove)
         except RuntimeError as exc:
@@ -302,7 +307,7 @@ class GraphCore:
         indeterminant system was damped near."""
         params = gtsam.ISAM2UpdateParams()
         params.force_relinearize = True
-        self._fresh, self._poses = {}, {}
+        self._fresh, self._poses, self._pinned = {}, {}, None
         recoveries: list[int] = []
         for _ in range(iterations):
             try:
@@ -340,7 +345,7 @@ class GraphCore:
         params = gtsam.ISAM2UpdateParams()
         params.constrainedKeys = last
         isam = gtsam.ISAM2(isam2_params(self.cfg))
-        self._fresh, self._poses = {}, {}
+        self._fresh, self._poses, self._pinned = {}, {}, None
         self._baseline, self._excess = [], 0.0
         result = isam.update(graph, used, params)
         self._isam = isam
@@ -388,6 +393,7 @@ class GraphCore:
                 if key is None:
                     raise
                 recoveries = self._recover(key, seed)
+        self._pin_if_better(seed)
         self.version += 1
         return UpdateResult(
             version=self.version,
@@ -398,6 +404,28 @@ class GraphCore:
         )
 
     # -- internals ----------------------------------------------------------------------------------------
+
+    def _pin_if_better(self, seed: gtsam.Values) -> None:
+        """Keep the seed as the estimate, until the graph next changes, where iSAM2's step from it is worse.
+
+        After a re-seed iSAM2's estimate is one Gauss-Newton step from the seed, undamped. On a graph whose
+        information is nearly singular that step can go far from a batch optimum the seed is at (GTSAM's w20000:
+        a final refinement at 339.9 re-seeded to an estimate at 58,367). Measured on the measured factors, as
+        every refinement is; on replay the same comparison pins the same seed.
+        """
+        graph = self.measured_graph()
+        stepped = self._isam.calculateEstimate()
+        seed = gtsam.Values(seed) if seed.size() == stepped.size() else self._estimate_like(seed, stepped)
+        if graph.error(seed) < graph.error(stepped):
+            self._pinned = seed
+
+    @staticmethod
+    def _estimate_like(seed: gtsam.Values, stepped: gtsam.Values) -> gtsam.Values:
+        """The seed on the graph's keys only (a seed may carry keys the graph has not)."""
+        out = gtsam.Values()
+        for k in stepped.keys():
+            out.insert(k, seed.atPose3(k))
+        return out
 
     def _reorder_due(self, reeliminated: int) -> bool:
         """Whether the Bayes tree has drifted far enough from a good ordering to pay for a rebuild.

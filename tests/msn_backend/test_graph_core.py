@@ -304,3 +304,46 @@ def test_keys_stay_sorted_and_unique_when_robots_interleave(cfg):
         core._add_keys(dict.fromkeys(new, gtsam.Pose3()))
         expected = np.union1d(expected, np.array(sorted(new), dtype=np.uint64))
         assert np.array_equal(core._keys, expected)
+
+
+def test_a_reseed_keeps_its_seed_as_the_estimate_where_the_undamped_step_from_it_is_worse(cfg, monkeypatch):
+    """iSAM2's estimate after a re-seed is one Gauss-Newton step from the seed. On a nearly singular graph that
+    step can go far from a converged seed (w20000: 20.66 -> 37,846); the seed then stays the estimate until the
+    next update. iSAM2's step is made to overshoot here (a fake of the solver inside the test of the core); a
+    step that improves on the seed is the estimate, as before."""
+    recs, values = chain_records(20)
+    recs.append(between_record(100, FactorKind.LOOP, 19, 0, msg_from_pose3(values[19].between(values[0])), COV))
+    core = GraphCore(cfg.graph)
+    core.update(recs, values)
+    optimum = core.estimate()
+    graph = core.measured_graph()
+    real_rebuild, overshoot = GraphCore.rebuild, gtsam.Pose3(gtsam.Rot3.Yaw(1.0), np.array([5.0, 0.0, 0.0]))
+
+    class Overshooting:  # iSAM2 whose step from the seed moves pose 7 far off
+        def __init__(self, isam):
+            self._isam = isam
+
+        def __getattr__(self, name):
+            return getattr(self._isam, name)
+
+        def calculateEstimate(self):
+            est = self._isam.calculateEstimate()
+            est.update(7, est.atPose3(7).compose(overshoot))
+            return est
+
+    def rebuild(self, values=None):
+        real_rebuild(self, values)
+        self._isam = Overshooting(self._isam)
+
+    monkeypatch.setattr(GraphCore, "rebuild", rebuild)
+    core.reseed(optimum)
+    assert core.estimate().equals(optimum, 1e-9)
+    assert core.measured_error() == pytest.approx(graph.error(optimum))
+    assert core.pose(7).equals(optimum.atPose3(7), 1e-9)
+    monkeypatch.setattr(GraphCore, "rebuild", real_rebuild)
+    nudged = gtsam.Values()
+    for k in optimum.keys():
+        nudged.insert(k, optimum.atPose3(k).retract(np.full(6, 1e-3)))
+    core.reseed(nudged)  # the real step improves on this seed: it is the estimate
+    assert core.measured_error() < graph.error(nudged)
+    assert core.estimate().equals(core._isam.calculateEstimate(), 1e-12)
