@@ -1,5 +1,7 @@
 """The consistency check alone (pure core: records in, a verdict out)."""
 
+from types import SimpleNamespace
+
 import gtsam
 import numpy as np
 import pytest
@@ -306,3 +308,30 @@ def test_the_checks_loop_free_solve_starts_at_the_odometrys_own_optimum(monkeypa
     out = refine_checked(base, loops, live, [not a for a in live], bent, 1.0, 22.46, 50.0)
     assert len(starts) == 1 and starts[0] < 1e-9 < base_only.error(bent), starts
     assert out.inliers == list(range(5)), out.attempts
+
+
+def test_the_winners_solve_runs_to_convergence_past_the_checks_budget(monkeypatch):
+    """The verdict's values re-seed the live graph, whose estimate is one Gauss-Newton step from them: a solve cut
+    short there leaves that step room to go far. The check's clock is made to advance one second per solve, and the
+    budget to run out just before the winner's final solve."""
+    gt, base, values = lap()
+    true = [loop(100 + k, 55 + k, k, gt[55 + k].between(gt[k])) for k in range(5)]
+    false = loop(200, 40, 10, gt[40].between(gt[10]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([2.0, 0.0, 0.0]))))
+    clock, calls = [0.0], []
+    real = consistency.lm
+
+    def lm(graph, initial, max_iterations, tol, deadline=float("inf")):
+        calls.append(deadline)
+        clock[0] += 1.0
+        return real(graph, initial, max_iterations, tol, deadline)
+
+    monkeypatch.setattr(consistency, "lm", lm)
+    monkeypatch.setattr(consistency, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
+    unlimited = consistency.check(base, true + [false], [False] * 5 + [True], values)
+    solves = len(calls)
+    clock[0], calls[:] = 0.0, []
+    v = consistency.check(base, true + [false], [False] * 5 + [True], values, budget_s=solves - 1.5)
+    assert "final" not in v.attempts, v.attempts
+    assert calls[-1] == float("inf")  # the winner's solve, past the budget, is not cut
+    assert v.inliers == unlimited.inliers == list(range(5))
+    assert v.values.equals(unlimited.values, 1e-9)
