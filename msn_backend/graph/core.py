@@ -393,7 +393,7 @@ class GraphCore:
                 if key is None:
                     raise
                 recoveries = self._recover(key, seed)
-        self._pin_if_better(seed)
+        self._pin_if_better()
         self.version += 1
         return UpdateResult(
             version=self.version,
@@ -405,8 +405,9 @@ class GraphCore:
 
     # -- internals ----------------------------------------------------------------------------------------
 
-    def _pin_if_better(self, seed: gtsam.Values) -> None:
-        """Keep the seed as the estimate, until the graph next changes, where iSAM2's step from it is worse.
+    def _pin_if_better(self) -> None:
+        """Keep the seed (iSAM2's linearization point right after the rebuild) as the estimate, until the graph
+        next changes, where iSAM2's step from it is worse.
 
         After a re-seed iSAM2's estimate is one Gauss-Newton step from the seed, undamped. On a graph whose
         information is nearly singular that step can go far from a batch optimum the seed is at (GTSAM's w20000:
@@ -414,18 +415,9 @@ class GraphCore:
         every refinement is; on replay the same comparison pins the same seed.
         """
         graph = self.measured_graph()
-        stepped = self._isam.calculateEstimate()
-        seed = gtsam.Values(seed) if seed.size() == stepped.size() else self._estimate_like(seed, stepped)
-        if graph.error(seed) < graph.error(stepped):
+        seed = self._isam.getLinearizationPoint()
+        if graph.error(seed) < graph.error(self._isam.calculateEstimate()):
             self._pinned = seed
-
-    @staticmethod
-    def _estimate_like(seed: gtsam.Values, stepped: gtsam.Values) -> gtsam.Values:
-        """The seed on the graph's keys only (a seed may carry keys the graph has not)."""
-        out = gtsam.Values()
-        for k in stepped.keys():
-            out.insert(k, seed.atPose3(k))
-        return out
 
     def _reorder_due(self, reeliminated: int) -> bool:
         """Whether the Bayes tree has drifted far enough from a good ordering to pay for a rebuild.
