@@ -702,12 +702,19 @@ class Backend:
             self._ack_points.append((self.recorder.appended, dict(self.seqs.contiguous)))
         had_loops = self.loops.pending > 0
         accepted = self._decide_loops(flush=self._flush_loops) if had_loops else []
+        outdated = self.loops.outdated()  # gated again at the next commit, against the map without them
+        out_ids = {lp.record_id for lp in outdated}
         ready, values = self.assembler.ready(self.core.has_key, self.core.pose)
+        ready = [r for r in ready if r.id not in out_ids]  # a reinstated loop's record may still be queued
         result = None
         quarantined: list[int] = []
-        if ready:
+        if ready or outdated:
             ready, remove = self._join_robots(ready)
-            result, quarantined = self._update(ready, values, remove)
+            result, quarantined = self._update(ready, values, remove + sorted(out_ids))
+        if outdated:
+            self.core.iterate()  # walk back from where they had pulled the estimate, as the post-check does
+            self.stats.retractions += len(outdated)
+            self._report_loops(outdated, retracted=True)
         if result is not None:
             self._post_check([lp for lp in accepted if lp.record_id not in quarantined])
             self._emit_recoveries(result)
@@ -1118,7 +1125,7 @@ class Backend:
                 why = f"residual d2 {v:.3g} <= {limit:.3g}"
             else:  # the chi-square tail: cheaper in than out (see consistency.check)
                 why = f"residual d2 {v:.3g} in the tail above {limit:.3g}, under the outlier's price"
-            self.loops.reinstate(lp, f"{verb}: {why} at the consistency solution over all {n} loops")
+            self.loops.reinstate(lp, f"{verb}: {why} at the consistency solution over all {n} loops", limit)
         self.stats.retractions += len(remove)
         if entry.keys:
             values = arrays_to_values(entry.keys, np.frombuffer(entry.poses).reshape(-1, 7))

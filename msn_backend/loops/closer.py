@@ -220,6 +220,7 @@ class LoopCloser:
         self._chain_d2: list[float] = []  # sorted: every gated loop's d2 with the odometry chain's uncertainty
         self._noise: float | None = None  # noise_scale, until a loop is gated again
         self._regated_at = 1.0  # the noise scale at which refused loops were last gated again
+        self._accepted_scale = 1.0  # at least the largest noise scale an accepted loop was let in at
 
     @property
     def noise_scale(self) -> float:
@@ -416,6 +417,32 @@ class LoopCloser:
             lp.decide(LoopStatus.PENDING, LoopLayer.NONE, f"gated again at noise scale {scale:.3g}")
         return again
 
+    def outdated(self) -> list[Loop]:
+        """Accepted loops let in at a noise scale ``REGATE_FACTOR`` times today's or more: out of the graph (the
+        caller removes their records), and gated again at the next commit, against the map without them.
+
+        The scale is measured on the loops gated so far, and the first of them can all be false: on the KITTI
+        simulator with look-alikes 2-8 m away, the first 41 loops (every one false, from 7 revisits) looked like
+        one chi-square 17,905 times too large, a check let all of them in at that scale, and the scale fell back
+        to 1 once the true loops came. The map kept the false loops (error 0 -> 334,957) until a later check
+        took them out, about 100 commits later; now 26. The opposite of :meth:`_regated`.
+        """
+        scale = self.noise_scale
+        if self._accepted_scale <= REGATE_FACTOR * scale:
+            return []
+        accepted = [lp for group in self._accepted.values() for lp in group]
+        out = [lp for lp in accepted if lp.numbers.get("accept_scale", 1.0) > REGATE_FACTOR * scale]
+        kept = [lp.numbers.get("accept_scale", 1.0) for lp in accepted if lp.numbers.get("accept_scale", 1.0)
+                <= REGATE_FACTOR * scale]  # fmt: skip
+        self._accepted_scale = max(kept, default=1.0)
+        for lp in out:
+            self._unaccept(lp)
+            lp.numbers["retractions"] = lp.numbers.get("retractions", 0.0) + 1
+            why = f"let in at noise scale {lp.numbers['accept_scale']:.3g}, now {scale:.3g}: gated again"
+            lp.decide(LoopStatus.PENDING, LoopLayer.MAHALANOBIS, why)
+            self._waiting.append(lp)
+        return out
+
     def _gate_or_refuse(self, view: EstimateView, lp: Loop, joints: _Joints) -> bool:
         """:meth:`_gate`, with a failure of its arithmetic (an estimate or covariance nobody foresaw) refusing that
         loop rather than the commit it is decided in."""
@@ -492,8 +519,11 @@ class LoopCloser:
             return lp.decide(LoopStatus.HELD, layer, f"{reason}; held for the consistency check")
         return self._accept(lp, layer, reason)
 
-    def _accept(self, lp: Loop, layer: LoopLayer, reason: str = "passed") -> Loop:
+    def _accept(self, lp: Loop, layer: LoopLayer, reason: str = "passed", scale: float | None = None) -> Loop:
+        """Into the accepted set; ``scale``: the noise scale it was judged at (default: today's)."""
         o = lp.oriented
+        lp.numbers["accept_scale"] = self.noise_scale if scale is None else scale
+        self._accepted_scale = max(self._accepted_scale, lp.numbers["accept_scale"])
         bisect.insort(self._accepted.setdefault((o.robot_new, o.robot_old), []), lp, key=lambda x: x.oriented.id_new)
         return lp.decide(LoopStatus.ACCEPTED, layer, reason)
 
@@ -525,14 +555,17 @@ class LoopCloser:
         lp.numbers["retractions"] = lp.numbers.get("retractions", 0.0) + (lp.status is LoopStatus.ACCEPTED)
         lp.decide(LoopStatus.REJECTED, LoopLayer.CONSISTENCY, reason)
 
-    def reinstate(self, lp: Loop, reason: str) -> None:
-        """Into the graph: a refused loop the check finds consistent, a held or a pooled one it confirms."""
+    def reinstate(self, lp: Loop, reason: str, limit: float | None = None) -> None:
+        """Into the graph: a refused loop the check finds consistent, a held or a pooled one it confirms.
+
+        ``limit``: the check's threshold, which holds the noise scale at the check's request."""
         lp.numbers["reinstatements"] = lp.numbers.get("reinstatements", 0.0) + 1
         if lp.status is LoopStatus.PENDING:  # out of wherever it waits, or it would be decided again
             self._pool = [x for x in self._pool if x.loop_id != lp.loop_id]
             self._waiting = [x for x in self._waiting if x.loop_id != lp.loop_id]
             self._votes.pop(lp.loop_id, None)
-        self._accept(lp, LoopLayer.CONSISTENCY, reason)
+        scale = None if limit is None else max(1.0, limit / self._gate_threshold)
+        self._accept(lp, LoopLayer.CONSISTENCY, reason, scale)
 
     # -- pairwise consistency -----------------------------------------------------------------------------
 

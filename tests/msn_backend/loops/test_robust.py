@@ -229,6 +229,49 @@ def test_a_false_loop_accepted_early_is_retracted_when_the_true_loops_arrive(gat
         resumed.close()
 
 
+def test_a_loop_let_in_at_a_noise_scale_that_later_falls_is_taken_out_and_gated_again(cfg, tmp_path, monkeypatch):
+    """The loops' noise scale is measured on the loops gated so far, and the first of them can all be false (the
+    KITTI simulator with look-alikes: 17,905 from 41 false loops, then 1 once true ones came). Here the scale reads
+    1e6 until keyframe 60: a false loop (50 said to coincide with 10, some 20 m away) gets in. Once the scale falls
+    it is taken out and refused by the gate against the map without it; the lap's loops are decided and the map
+    ends as in the clean run, and the journal replays it all."""
+    from msn_backend.loops.closer import LoopCloser
+
+    measured = LoopCloser.noise_scale.fget
+    monkeypatch.setattr(
+        LoopCloser, "noise_scale", property(lambda self: 1e6 if self._latest.get("r1", 0) < 60 else measured(self))
+    )
+    gt = circle(n=120, radius=30.0)
+    loops = true_loops(gt, np.random.default_rng(7), range(100, 120), offset=100)
+    clean = stream(cfg, gt, loops, close=False)
+    loops[50] = [(10, gtsam.Pose3(), LOOP_SIGMA)]
+    run = tmp_path / "run"
+    backend = stream(cfg, gt, loops, run_dir=run, close=False)
+    st = status_of(backend)
+    lp = st[(50, 10)]
+    assert lp.status is LoopStatus.REJECTED and lp.layer is LoopLayer.MAHALANOBIS, lp.reason
+    assert lp.numbers["retractions"] == 1
+    (event,) = [e for e in backend.events if e.kind is EventKind.LOOP_RETRACTED]
+    assert event.details["loop_id"] == lp.loop_id and "let in at noise scale 1e+06, now 1" in event.message
+    decisions = lambda b: {k: (v.status, v.layer) for k, v in status_of(b).items() if k != (50, 10)}  # noqa: E731
+    assert decisions(backend) == decisions(clean)  # the lap's loops are held for the check, as without it
+    assert max_gap(backend.core.estimate(), clean.core.estimate()) < 1e-3
+    backend.close()
+    clean.close()
+    assert all(st[(i, i - 100)].status is LoopStatus.ACCEPTED for i in range(100, 120))
+    assert max_gap(backend.core.estimate(), clean.core.estimate()) < 1e-3
+
+    resumed = Backend.resume(run, workers=False)
+    try:
+        assert {k: (v.status, v.layer) for k, v in status_of(resumed).items()} == {
+            k: (v.status, v.layer) for k, v in st.items()
+        }
+        rec = lambda b: sorted((r.kind, tuple(r.keys)) for r in b.core.records)  # noqa: E731
+        assert rec(resumed) == rec(backend)
+    finally:
+        resumed.close()
+
+
 def test_a_loop_the_odometry_strains_to_close_is_kept(gated):
     """One loop closing a long drift, no other loop near it: a robust solve alone (DCS) prefers ignoring it
     (CSAIL has such a loop; without it the map is 50 times the optimum's error). The check keeps it."""
