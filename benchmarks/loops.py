@@ -83,7 +83,11 @@ def run(
     seed: int = 0,
     sim_cfg: SimConfig | None = None,
     progress: Progress | None = None,
+    keyframe_hz: float = 0.0,
 ) -> dict:
+    """``keyframe_hz``: keyframes a second, as a robot sends them (0: as fast as the graph takes them). Paced, the
+    background checks land mid-stream and the live map's path is measured; as fast as possible, a short trajectory
+    may end before any check does, and only the final check decides."""
     path = Path(path)
     cfg = copy.deepcopy(cfg)
     sc = copy.deepcopy(sim_cfg) if sim_cfg is not None else SimConfig()
@@ -98,11 +102,14 @@ def run(
     backend.wait_ready()
     t0 = time.perf_counter()
     for n, batch in enumerate(batches):
+        if keyframe_hz > 0:
+            time.sleep(max(0.0, t0 + n / keyframe_hz - time.perf_counter()))
         for msg in batch:
             backend.submit(msg)
         backend.commit()
         if progress is not None:
             progress(n + 1, len(batches))
+    live = backend.core.estimate()  # the live map at the last keyframe, before the final check and refinement
     backend.close()
     ours_s = time.perf_counter() - t0
 
@@ -165,6 +172,7 @@ def run(
 
     ate_oracle = ate_of(oracle)
     ate_ours = ate_m(gt, _matrices(backend.core.estimate(), keys))
+    ate_live = ate_m(gt, _matrices(live, keys))
     out = {
         "benchmark": "loops",
         "dataset": path.name,
@@ -172,6 +180,7 @@ def run(
         "seed": seed,
         "lookalike_distance_m": list(sc.lookalike_distance_m),
         "swap_loops": sc.swap_loops,
+        "keyframe_hz": keyframe_hz,
         "keyframes": len(batches),
         "candidates": len(loops),
         "candidates_true": n_true,
@@ -186,6 +195,7 @@ def run(
         "rejected_by_layer": by_layer,
         "ate_odom_m": ate_m(gt, np.stack([pose3_from_msg(b[0].T_world_cam).matrix() for b in batches])),
         "ate_ours_m": ate_ours,
+        "ate_live_m": ate_live,
         "ate_oracle_m": ate_oracle,
         "ate_ratio": ate_ours / ate_oracle if ate_oracle > 0 else float("nan"),
         "ate_oracle_gaussian_m": ate_of(oracle_gaussian),

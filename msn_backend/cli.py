@@ -94,7 +94,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         update, bar = progress_bar(Path(args.path).name)
         with bar:
             result = loops.run(
-                args.path, TrajectoryFormat(args.format), cfg, args.outliers, args.seed, sim, progress=update
+                args.path,
+                TrajectoryFormat(args.format),
+                cfg,
+                args.outliers,
+                args.seed,
+                sim,
+                progress=update,
+                keyframe_hz=args.keyframe_hz,
             )
     elif args.what == "robust":
         from benchmarks import robust
@@ -494,6 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="loops: a look-alike copies a place this far from its own",
     )  # fmt: skip
     b.add_argument("--swap-loops", action="store_true", help="loops: random false loops written older -> newer")
+    b.add_argument(
+        "--keyframe-hz", type=float, default=0.0,
+        help="loops: keyframes a second, as a robot sends them (default 0: as fast as the graph takes them)",
+    )  # fmt: skip
     b.add_argument("--seed", type=int, default=0, help="loops, robust: random seed")
     b.add_argument("--kind", choices=["random", "local", "group"], default="random", help="robust: false loops")
     b.add_argument("--count", type=int, default=100, help="robust: how many false loops")
