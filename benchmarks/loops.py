@@ -88,6 +88,8 @@ def run(
     """``keyframe_hz``: keyframes a second, as a robot sends them (0: as fast as the graph takes them). Paced, the
     background checks land mid-stream and the live map's path is measured; as fast as possible, a short trajectory
     may end before any check does, and only the final check decides."""
+    if keyframe_hz < 0:
+        raise ValueError(f"keyframe_hz must be positive (or 0: as fast as the graph takes them), got {keyframe_hz}")
     path = Path(path)
     cfg = copy.deepcopy(cfg)
     sc = copy.deepcopy(sim_cfg) if sim_cfg is not None else SimConfig()

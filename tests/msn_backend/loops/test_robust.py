@@ -27,6 +27,20 @@ def max_gap(a: gtsam.Values, b: gtsam.Values) -> float:
     return max(np.linalg.norm(a.atPose3(k).translation() - b.atPose3(k).translation()) for k in b.keys())
 
 
+def assert_resumes_the_same(run, backend, st) -> None:
+    """The journal replays the session: the resumed one has the same loop decisions, records and estimate."""
+    resumed = Backend.resume(run, workers=False)
+    try:
+        assert {k: (v.status, v.layer) for k, v in status_of(resumed).items()} == {
+            k: (v.status, v.layer) for k, v in st.items()
+        }
+        rec = lambda b: sorted((r.kind, tuple(r.keys)) for r in b.core.records)  # noqa: E731
+        assert rec(resumed) == rec(backend)
+        assert max_gap(resumed.core.estimate(), backend.core.estimate()) < 1e-6
+    finally:
+        resumed.close()
+
+
 def true_loops(gt, rng, queries, offset):
     return {i: [(i - offset, noisy(gt[i].between(gt[i - offset]), LOOP_SIGMA, rng), LOOP_SIGMA)] for i in queries}
 
@@ -217,16 +231,7 @@ def test_a_false_loop_accepted_early_is_retracted_when_the_true_loops_arrive(gat
     clean.close()
     assert max_gap(backend.core.estimate(), clean.core.estimate()) < 1e-3  # the map recovered
 
-    resumed = Backend.resume(run, workers=False)
-    try:
-        assert {k: (v.status, v.layer) for k, v in status_of(resumed).items()} == {
-            k: (v.status, v.layer) for k, v in st.items()
-        }
-        rec = lambda b: sorted((r.kind, tuple(r.keys)) for r in b.core.records)  # noqa: E731
-        assert rec(resumed) == rec(backend)
-        assert max_gap(resumed.core.estimate(), backend.core.estimate()) < 1e-6
-    finally:
-        resumed.close()
+    assert_resumes_the_same(run, backend, st)
 
 
 def test_a_loop_let_in_at_a_noise_scale_that_later_falls_is_taken_out_and_gated_again(cfg, tmp_path, monkeypatch):
@@ -261,15 +266,7 @@ def test_a_loop_let_in_at_a_noise_scale_that_later_falls_is_taken_out_and_gated_
     assert all(st[(i, i - 100)].status is LoopStatus.ACCEPTED for i in range(100, 120))
     assert max_gap(backend.core.estimate(), clean.core.estimate()) < 1e-3
 
-    resumed = Backend.resume(run, workers=False)
-    try:
-        assert {k: (v.status, v.layer) for k, v in status_of(resumed).items()} == {
-            k: (v.status, v.layer) for k, v in st.items()
-        }
-        rec = lambda b: sorted((r.kind, tuple(r.keys)) for r in b.core.records)  # noqa: E731
-        assert rec(resumed) == rec(backend)
-    finally:
-        resumed.close()
+    assert_resumes_the_same(run, backend, st)
 
 
 def test_a_loop_the_odometry_strains_to_close_is_kept(gated):
