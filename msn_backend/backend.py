@@ -705,7 +705,8 @@ class Backend:
         outdated = self.loops.outdated()  # gated again at the next commit, against the map without them
         out_ids = {lp.record_id for lp in outdated}
         ready, values = self.assembler.ready(self.core.has_key, self.core.pose)
-        ready = [r for r in ready if r.id not in out_ids]  # a reinstated loop's record may still be queued
+        if out_ids:  # a reinstated loop's record may still be queued
+            ready = [r for r in ready if r.id not in out_ids]
         result = None
         quarantined: list[int] = []
         if ready or outdated:

@@ -430,11 +430,9 @@ class LoopCloser:
         scale = self.noise_scale
         if self._accepted_scale <= REGATE_FACTOR * scale:
             return []
-        accepted = [lp for group in self._accepted.values() for lp in group]
-        out = [lp for lp in accepted if lp.numbers.get("accept_scale", 1.0) > REGATE_FACTOR * scale]
-        kept = [lp.numbers.get("accept_scale", 1.0) for lp in accepted if lp.numbers.get("accept_scale", 1.0)
-                <= REGATE_FACTOR * scale]  # fmt: skip
-        self._accepted_scale = max(kept, default=1.0)
+        at = [(lp, lp.numbers["accept_scale"]) for group in self._accepted.values() for lp in group]
+        out = [lp for lp, a in at if a > REGATE_FACTOR * scale]
+        self._accepted_scale = max((a for _, a in at if a <= REGATE_FACTOR * scale), default=1.0)
         for lp in out:
             self._unaccept(lp)
             lp.numbers["retractions"] = lp.numbers.get("retractions", 0.0) + 1
