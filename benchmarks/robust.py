@@ -216,6 +216,29 @@ class Scorer:
         return Score(self.graph.error(values) / self.optimum_error, ate_m(self._ref, est))
 
 
+PLAUSIBLE_P = 0.999
+"""Chi-square quantile of :func:`innovations` under which a false loop is one its own noise model explains."""
+
+
+def innovations(edges: list[Edge], score: Scorer, key: Callable[[int], int]) -> dict[str, float]:
+    """Each edge's innovation against the clean graph, "i->j": d2 of its measurement at the clean optimum under
+    its own covariance plus the two poses' relative covariance there (their joint marginal).
+
+    Vertigo's generator draws a measurement near the identity and never checks it against the map. Two poses a few
+    steps apart where the robot hardly moved then get a "false" loop that is a fair sample of its own noise model
+    given the true map (CSAIL with 500 local false loops: 410 -> 412 at 2.27, chi-square(3)'s median). No test on
+    the measurement and its covariance refuses such a loop without refusing true loops as often.
+    """
+    marginals = gtsam.Marginals(score.graph, score.optimum)
+    out: dict[str, float] = {}
+    for e in edges:
+        a, b = key(e.i), key(e.j)
+        T = score.optimum.atPose3(a).between(score.optimum.atPose3(b))
+        rel = gates.relative_covariance(T, marginals.jointMarginalCovariance([a, b]).fullMatrix())
+        out[f"{e.i}->{e.j}"] = gates.residual_d2(pose3_from_msg(e.T_i_j), e.covariance + rel, T)
+    return out
+
+
 # -- baselines -------------------------------------------------------------------------------------------
 
 
@@ -320,6 +343,15 @@ def run(
     clean_estimate = clean_backend.core.estimate()
     score.consider("clean_run", clean_estimate)  # before anything is scored: one reference for every figure
     ours, ours_live = score(estimate), score(live)
+    limit = gates.chi2_threshold(PLAUSIBLE_P, 3 if clean.planar else 6)
+    try:
+        innovation = innovations(false_edges, score, key)
+        plausibility = {"false_loops_plausible": sum(v <= limit for v in innovation.values())}
+    except RuntimeError as exc:  # the clean graph's marginals: an ill-conditioned graph reports, never stops
+        innovation, plausibility = {}, {"innovations_failed": first_line(exc)}
+    in_false = {
+        f"{min(lp.id_from, lp.id_to)}->{max(lp.id_from, lp.id_to)}" for lp in accepted if lp.origin.seq in false_seqs
+    }
     out = {
         "benchmark": "robust",
         "dataset": path.name,
@@ -337,6 +369,8 @@ def run(
         "loop_precision": accepted_true / len(accepted) if accepted else float("nan"),
         "loop_recall": accepted_true / n_true if n_true else float("nan"),
         "accepted_false": accepted_false,
+        **plausibility,
+        "accepted_false_innovations": {n: innovation[n] for n in sorted(in_false) if n in innovation},
         "rejected_by_layer": by_layer,
         "retractions": summary["loops_retracted"],
         "reinstatements": summary["loops_reinstated"],

@@ -3,10 +3,12 @@
 import json
 import math
 
+import gtsam
 import numpy as np
 import pytest
 
 from benchmarks import pgo, robust
+from factors.builders import msg_from_pose3
 from frontends.posegraph import read_pose_graph
 from msn_backend.cli import main
 from tests.conftest import data_file
@@ -52,3 +54,24 @@ def test_bench_robust_cli_prints_one_json_object_last(capsys):
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["benchmark"] == "robust" and report["kind"] == "group" and report["count"] == 20
     assert np.isfinite(report["p99_update_ms"]) and report["p99_ratio"] > 0
+
+
+def test_a_false_loops_innovation_is_what_it_costs_the_clean_optimum(cfg):
+    graph = read_pose_graph(data_file(SMALL_GRID))
+    score = robust.Scorer(graph, lambda i: i)
+    T = score.optimum.atPose3(3).between(score.optimum.atPose3(9))
+    cov = next(e for e in graph.edges if not robust.is_odometry(e)).covariance
+    xi = np.sqrt(np.diag(cov)) * 1.5
+    fair = robust.Edge(3, 9, msg_from_pose3(T.compose(gtsam.Pose3.Expmap(xi))), cov, -1)
+    far = robust.Edge(5, 40, msg_from_pose3(gtsam.Pose3()), cov, -1)  # poses 5 and 40 said to coincide
+    found = robust.innovations([fair, far], score, lambda i: i)
+    d2 = float(xi @ np.linalg.solve(cov, xi))  # its d2 at the optimum, under its own covariance alone
+    assert 0.0 < found["3->9"] < d2 < robust.gates.chi2_threshold(robust.PLAUSIBLE_P, 6) < found["5->40"]
+    # The innovation is twice what adding the loop costs the optimum (exact for a linear model; here within 2 %).
+    with_loop = gtsam.NonlinearFactorGraph()
+    with_loop.push_back(score.graph)
+    with_loop.add(
+        gtsam.BetweenFactorPose3(3, 9, T.compose(gtsam.Pose3.Expmap(xi)), gtsam.noiseModel.Gaussian.Covariance(cov))
+    )
+    solved = robust._lm(with_loop, score.optimum)
+    assert 2.0 * (with_loop.error(solved) - score.optimum_error) == pytest.approx(found["3->9"], rel=0.02)
