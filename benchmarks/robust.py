@@ -44,6 +44,8 @@ LOCAL_SPAN = 20
 FALSE_TRANS_SIGMA_M = 0.3
 FALSE_ROT_SIGMA_RAD = np.radians(10.0)
 ROBOT = "robot"
+MAX_DRAWS = 100
+"""Draws per false loop before spoil gives up (a ``keep`` that refuses nearly everything)."""
 
 
 class OutlierKind(enum.StrEnum):
@@ -56,8 +58,13 @@ def is_odometry(e: Edge) -> bool:
     return abs(e.j - e.i) == 1
 
 
-def spoil(graph: PoseGraph, kind: OutlierKind, count: int, seed: int) -> list[Edge]:
-    """``count`` false loops for ``graph`` (see the module docstring); deterministic for a seed."""
+def spoil(
+    graph: PoseGraph, kind: OutlierKind, count: int, seed: int, keep: Callable[[Edge], bool] | None = None
+) -> list[Edge]:
+    """``count`` false loops for ``graph`` (see the module docstring); deterministic for a seed.
+
+    ``keep``: a draw it refuses is skipped and the drawing goes on, so the loops it keeps are those of the plain
+    draw, in order, and more of them follow (:func:`refuted_by`)."""
     rng = np.random.default_rng(seed)
     ids = graph.pose_ids
     n = len(ids)
@@ -65,7 +72,9 @@ def spoil(graph: PoseGraph, kind: OutlierKind, count: int, seed: int) -> list[Ed
     chain = {e.i: e for e in graph.edges if e.j == e.i + 1}
     size = GROUP_SIZE if kind is OutlierKind.GROUP else 1
     out: list[Edge] = []
-    while len(out) < count:
+    for _ in range(MAX_DRAWS * count):
+        if len(out) >= count:
+            break
         g = min(size, count - len(out))
         a = int(rng.integers(0, n - g))
         if kind is OutlierKind.LOCAL:
@@ -86,13 +95,17 @@ def spoil(graph: PoseGraph, kind: OutlierKind, count: int, seed: int) -> list[Ed
         T_a, T_b = gtsam.Pose3(), gtsam.Pose3()  # T_{a, a+k} and T_{b, b+k} along the file's odometry
         for k in range(g):
             ia, ib = ids[a + k], ids[b + k]
-            out.append(Edge(ia, ib, msg_from_pose3(T_a.inverse().compose(z).compose(T_b)), cov.copy(), -1))
+            edge = Edge(ia, ib, msg_from_pose3(T_a.inverse().compose(z).compose(T_b)), cov.copy(), -1)
+            if keep is None or keep(edge):
+                out.append(edge)
             if k + 1 < g:
                 step_a, step_b = chain.get(ia), chain.get(ib)
                 if step_a is None or step_b is None:
                     break  # the stretch leaves the chain: the group ends here
                 T_a = T_a.compose(pose3_from_msg(step_a.T_i_j))
                 T_b = T_b.compose(pose3_from_msg(step_b.T_i_j))
+    if len(out) < count:
+        raise ValueError(f"only {len(out)} of {count} false loops drawn in {MAX_DRAWS * count} draws")
     return out[:count]
 
 
@@ -226,17 +239,29 @@ def innovations(edges: list[Edge], score: Scorer, key: Callable[[int], int]) -> 
 
     Vertigo's generator draws a measurement near the identity and never checks it against the map. Two poses a few
     steps apart where the robot hardly moved then get a "false" loop that is a fair sample of its own noise model
-    given the true map (CSAIL with 500 local false loops: 410 -> 412 at 2.27, chi-square(3)'s median). No test on
-    the measurement and its covariance refuses such a loop without refusing true loops as often.
+    given the true map (CSAIL with 500 local false loops: 410 -> 412 at 2.27, chi-square(3)'s median, while 4 of
+    CSAIL's 128 true loops are above it). No test on the measurements and their covariances refuses such a loop
+    without refusing those true loops with it.
     """
     marginals = gtsam.Marginals(score.graph, score.optimum)
-    out: dict[str, float] = {}
-    for e in edges:
-        a, b = key(e.i), key(e.j)
-        T = score.optimum.atPose3(a).between(score.optimum.atPose3(b))
-        rel = gates.relative_covariance(T, marginals.jointMarginalCovariance([a, b]).fullMatrix())
-        out[f"{e.i}->{e.j}"] = gates.residual_d2(pose3_from_msg(e.T_i_j), e.covariance + rel, T)
-    return out
+    return {f"{e.i}->{e.j}": _innovation(e, score.optimum, marginals, key) for e in edges}
+
+
+def _innovation(e: Edge, optimum: gtsam.Values, marginals: gtsam.Marginals, key: Callable[[int], int]) -> float:
+    a, b = key(e.i), key(e.j)
+    T = optimum.atPose3(a).between(optimum.atPose3(b))
+    rel = gates.relative_covariance(T, marginals.jointMarginalCovariance([a, b]).fullMatrix())
+    return gates.residual_d2(pose3_from_msg(e.T_i_j), e.covariance + rel, T)
+
+
+def refuted_by(clean: PoseGraph) -> Callable[[Edge], bool]:
+    """Whether a false loop's innovation against ``clean`` is over chi-square's ``PLAUSIBLE_P`` quantile (for
+    ``spoil(..., keep=...)``): a loop its own noise model refutes, given the true map."""
+    key = lambda i: i  # noqa: E731
+    score = Scorer(clean, key)
+    marginals = gtsam.Marginals(score.graph, score.optimum)
+    limit = gates.chi2_threshold(PLAUSIBLE_P, 3 if clean.planar else 6)
+    return lambda e: _innovation(e, score.optimum, marginals, key) > limit
 
 
 # -- baselines -------------------------------------------------------------------------------------------
@@ -297,11 +322,14 @@ def run(
     progress: Progress | None = None,
     with_baselines: bool = True,
     write: str | Path | None = None,
+    refutable_only: bool = False,
 ) -> dict:
-    """``write``: also save the spoiled graph there as g2o (``bench pgo FILE --clean ORIGINAL`` scores it)."""
+    """``write``: also save the spoiled graph there as g2o (``bench pgo FILE --clean ORIGINAL`` scores it).
+    ``refutable_only``: only false loops whose own noise model refutes them given the clean map
+    (:func:`refuted_by`); Vertigo's generator does not ask."""
     path = Path(path)
     clean = read_pose_graph(path, cfg.graph.planar_lift_scale)
-    false_edges = spoil(clean, kind, count, seed)
+    false_edges = spoil(clean, kind, count, seed, keep=refuted_by(clean) if refutable_only else None)
     spoiled = with_edges(clean, clean.edges + false_edges)
     if reverse:  # every loop written newer -> older (g2o files write older -> newer)
         spoiled = with_edges(spoiled, [e if is_odometry(e) else reversed_edge(e) for e in spoiled.edges])
@@ -359,6 +387,7 @@ def run(
         "count": count,
         "seed": seed,
         "reverse": reverse,
+        "refutable_only": refutable_only,
         "poses": len(clean.pose_ids),
         "true_loops": n_true,
         "false_loops": len(false_seqs),

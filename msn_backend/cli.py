@@ -117,6 +117,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 reverse=args.reverse,
                 progress=update,
                 write=args.write,
+                refutable_only=args.refutable_only,
             )
     elif args.what == "tracking":
         from benchmarks import tracking
@@ -509,6 +510,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--kind", choices=["random", "local", "group"], default="random", help="robust: false loops")
     b.add_argument("--count", type=int, default=100, help="robust: how many false loops")
     b.add_argument("--reverse", action="store_true", help="robust: write every loop newer -> older")
+    b.add_argument(
+        "--refutable-only",
+        action="store_true",
+        help="robust: only false loops whose innovation against the clean graph is over chi-square 0.999",
+    )
     b.add_argument("--write", help="robust: also save the spoiled graph to this g2o file")
     b.add_argument("--clean", help="pgo: the outlier-free original of a spoiled file, to score the estimate on")
     b.add_argument(

@@ -50,9 +50,11 @@ def test_bench_robust_reports_ours_and_every_baseline(cfg, tmp_path):
 
 
 def test_bench_robust_cli_prints_one_json_object_last(capsys):
-    assert main(["bench", "robust", str(data_file(SMALL_GRID)), "--kind", "group", "--count", "20", "--json"]) == 0
+    args = ["bench", "robust", str(data_file(SMALL_GRID)), "--kind", "group", "--count", "20", "--refutable-only"]
+    assert main([*args, "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["benchmark"] == "robust" and report["kind"] == "group" and report["count"] == 20
+    assert report["refutable_only"] and report["false_loops_plausible"] == 0
     assert np.isfinite(report["p99_update_ms"]) and report["p99_ratio"] > 0
 
 
@@ -75,3 +77,20 @@ def test_a_false_loops_innovation_is_what_it_costs_the_clean_optimum(cfg):
     )
     solved = robust._lm(with_loop, score.optimum)
     assert 2.0 * (with_loop.error(solved) - score.optimum_error) == pytest.approx(found["3->9"], rel=0.02)
+
+
+def test_refutable_only_keeps_the_plain_draws_it_accepts_in_order_and_refuses_a_loop_the_map_explains():
+    graph = read_pose_graph(data_file(SMALL_GRID))
+    plain = robust.spoil(graph, robust.OutlierKind.LOCAL, 30, seed=1)
+    even = robust.spoil(graph, robust.OutlierKind.LOCAL, 30, seed=1, keep=lambda e: e.i % 2 == 0)
+    first = [(e.i, e.j, e.T_i_j) for e in plain if e.i % 2 == 0]
+    assert len(even) == 30 and all(e.i % 2 == 0 for e in even)
+    assert 0 < len(first) < 30 and [(e.i, e.j, e.T_i_j) for e in even[: len(first)]] == first
+    with pytest.raises(ValueError, match="false loops drawn"):
+        robust.spoil(graph, robust.OutlierKind.LOCAL, 5, seed=1, keep=lambda e: False)
+    refuted = robust.refuted_by(graph)
+    score = robust.Scorer(graph, lambda i: i)
+    T = score.optimum.atPose3(3).between(score.optimum.atPose3(9))
+    cov = next(e for e in graph.edges if not robust.is_odometry(e)).covariance
+    assert not refuted(robust.Edge(3, 9, msg_from_pose3(T), cov, -1))  # exactly what the map says
+    assert refuted(robust.Edge(5, 40, msg_from_pose3(gtsam.Pose3()), cov, -1))
