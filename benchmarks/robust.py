@@ -312,6 +312,22 @@ def _stream(graph: PoseGraph, cfg: Config, progress: Progress | None) -> tuple[B
     return backend, [m for batch in batches for m in batch], summary, live
 
 
+def false_loop_seqs(spoiled: PoseGraph, messages: list, false_ids: set[int]) -> set[int]:
+    """The seqs of the loop messages that carry one of the edges ``false_ids`` (by ``id``), matched along the
+    streaming plan and not by their two poses: a file can hold a true loop between the same two poses as a false
+    one (M3500 has 1856 -> 1861, 2512 -> 2545, 2935 -> 2944 and 3392 -> 3396, all drawn at 500 false loops), and
+    matched by pair the true one counts as false."""
+    loop_messages = (m for m in messages if isinstance(m, schema.RelativePose) and m.kind is schema.RelativeKind.LOOP)
+    out: set[int] = set()
+    for step in plan(spoiled):
+        for e, m in zip(step.loops, loop_messages, strict=False):
+            if (m.from_id, m.to_id) != (e.i, e.j):
+                raise RuntimeError(f"loop message {m.from_id} -> {m.to_id} does not follow the plan's {e.i} -> {e.j}")
+            if id(e) in false_ids:
+                out.add(m.seq)
+    return out
+
+
 def run(
     path: str | Path,
     cfg: Config,
@@ -335,7 +351,7 @@ def run(
         spoiled = with_edges(spoiled, [e if is_odometry(e) else reversed_edge(e) for e in spoiled.edges])
     if write is not None:
         write_g2o(spoiled, write)
-    is_false = {(e.i, e.j) for e in false_edges} | {(e.j, e.i) for e in false_edges}
+    false_ids = {id(e) for e in spoiled.edges[len(clean.edges) :]}
 
     t0 = time.perf_counter()
     backend, messages, summary, live = _stream(spoiled, cfg, progress)
@@ -343,14 +359,7 @@ def run(
     key = lambda i: backend.keys.pose(ROBOT, i)  # noqa: E731
     score = Scorer(clean, key)
 
-    # Which of the backend's loops were false: match each to the message that carried it.
-    false_seqs = {
-        m.seq
-        for m in messages
-        if isinstance(m, schema.RelativePose)
-        and m.kind is schema.RelativeKind.LOOP
-        and (m.from_id, m.to_id) in is_false
-    }
+    false_seqs = false_loop_seqs(spoiled, messages, false_ids)
     n_true = sum(isinstance(m, schema.RelativePose) and m.kind is schema.RelativeKind.LOOP for m in messages) - len(
         false_seqs
     )

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks import pgo, robust
-from factors.builders import msg_from_pose3
+from factors.builders import msg_from_pose3, pose3_from_msg
 from frontends.posegraph import read_pose_graph
 from msn_backend.cli import main
 from tests.conftest import data_file
@@ -94,3 +94,14 @@ def test_refutable_only_keeps_the_plain_draws_it_accepts_in_order_and_refuses_a_
     cov = next(e for e in graph.edges if not robust.is_odometry(e)).covariance
     assert not refuted(robust.Edge(3, 9, msg_from_pose3(T), cov, -1))  # exactly what the map says
     assert refuted(robust.Edge(5, 40, msg_from_pose3(gtsam.Pose3()), cov, -1))
+
+
+def test_a_false_loop_between_the_poses_of_a_true_one_leaves_the_true_one_counted_true(cfg, monkeypatch):
+    graph = read_pose_graph(data_file(SMALL_GRID))
+    true = next(e for e in graph.edges if not robust.is_odometry(e))
+    off = pose3_from_msg(true.T_i_j).compose(gtsam.Pose3(gtsam.Rot3(), np.array([5.0, 0.0, 0.0])))
+    false = robust.Edge(true.i, true.j, msg_from_pose3(off), true.covariance.copy(), -1)  # the same pair, 5 m off
+    monkeypatch.setattr(robust, "spoil", lambda *args, **kwargs: [false])
+    r = robust.run(data_file(SMALL_GRID), cfg, robust.OutlierKind.LOCAL, 1, with_baselines=False)
+    assert (r["true_loops"], r["false_loops"]) == (173, 1)
+    assert r["accepted_false"] == 0 and r["loop_precision"] == 1.0 and r["loop_recall"] == 1.0, r
