@@ -243,25 +243,34 @@ def innovations(edges: list[Edge], score: Scorer, key: Callable[[int], int]) -> 
     CSAIL's 128 true loops are above it). No test on the measurements and their covariances refuses such a loop
     without refusing those true loops with it.
     """
+    innovation = innovation_of(score, key)
+    return {f"{e.i}->{e.j}": innovation(e) for e in edges}
+
+
+def innovation_of(score: Scorer, key: Callable[[int], int]) -> Callable[[Edge], float]:
+    """An edge's innovation against ``score``'s clean graph (see :func:`innovations`); its marginals computed once."""
     marginals = gtsam.Marginals(score.graph, score.optimum)
-    return {f"{e.i}->{e.j}": _innovation(e, score.optimum, marginals, key) for e in edges}
+
+    def innovation(e: Edge) -> float:
+        a, b = key(e.i), key(e.j)
+        T = score.optimum.atPose3(a).between(score.optimum.atPose3(b))
+        rel = gates.relative_covariance(T, marginals.jointMarginalCovariance([a, b]).fullMatrix())
+        return gates.residual_d2(pose3_from_msg(e.T_i_j), e.covariance + rel, T)
+
+    return innovation
 
 
-def _innovation(e: Edge, optimum: gtsam.Values, marginals: gtsam.Marginals, key: Callable[[int], int]) -> float:
-    a, b = key(e.i), key(e.j)
-    T = optimum.atPose3(a).between(optimum.atPose3(b))
-    rel = gates.relative_covariance(T, marginals.jointMarginalCovariance([a, b]).fullMatrix())
-    return gates.residual_d2(pose3_from_msg(e.T_i_j), e.covariance + rel, T)
+def plausible_limit(planar: bool) -> float:
+    """The innovation under which a false loop is one its own noise model explains (3 DoF planar, 6 in 3D)."""
+    return gates.chi2_threshold(PLAUSIBLE_P, 3 if planar else 6)
 
 
 def refuted_by(clean: PoseGraph) -> Callable[[Edge], bool]:
-    """Whether a false loop's innovation against ``clean`` is over chi-square's ``PLAUSIBLE_P`` quantile (for
+    """Whether a false loop's innovation against ``clean`` is over :func:`plausible_limit` (for
     ``spoil(..., keep=...)``): a loop its own noise model refutes, given the true map."""
     key = lambda i: i  # noqa: E731
-    score = Scorer(clean, key)
-    marginals = gtsam.Marginals(score.graph, score.optimum)
-    limit = gates.chi2_threshold(PLAUSIBLE_P, 3 if clean.planar else 6)
-    return lambda e: _innovation(e, score.optimum, marginals, key) > limit
+    innovation, limit = innovation_of(Scorer(clean, key), key), plausible_limit(clean.planar)
+    return lambda e: innovation(e) > limit
 
 
 # -- baselines -------------------------------------------------------------------------------------------
@@ -380,9 +389,9 @@ def run(
     clean_estimate = clean_backend.core.estimate()
     score.consider("clean_run", clean_estimate)  # before anything is scored: one reference for every figure
     ours, ours_live = score(estimate), score(live)
-    limit = gates.chi2_threshold(PLAUSIBLE_P, 3 if clean.planar else 6)
     try:
         innovation = innovations(false_edges, score, key)
+        limit = plausible_limit(clean.planar)
         plausibility = {"false_loops_plausible": sum(v <= limit for v in innovation.values())}
     except RuntimeError as exc:  # the clean graph's marginals: an ill-conditioned graph reports, never stops
         innovation, plausibility = {}, {"innovations_failed": first_line(exc)}
